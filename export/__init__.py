@@ -1,0 +1,1 @@
+"""Training side of pishgu-edge: the torch model, data batching, training, ONNX export."""

@@ -1,0 +1,151 @@
+"""Training batches: whole scenes per step, with a frame index, and scene-level augmentation.
+
+A batch holds several scenes (graphs) stacked along the subject axis; ``frame_index`` (n,) long
+says which scene each subject belongs to, so the model's GIN never mixes scenes. Scenes are
+shuffled (never split) with a caller-owned ``torch.Generator``, so a seed fixes the order.
+
+Augmentation (:class:`Augment`) transforms WHOLE scenes (every subject of a scene together, its
+observed and future positions alike) with torch ops on the batch:
+
+* rotation by a uniform angle in [0, 2 pi) about the scene's centre (mean last observed position),
+* reflection (y -> -y before the rotation) with probability 1/2,
+* optional isotropic scale (uniform in [1 - s, 1 + s]) about the same centre,
+* optional translation (normal, sigma metres per axis),
+* optional observation noise (normal, sigma per coordinate, observed steps only; targets clean).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterator, Optional
+
+import numpy as np
+import torch
+
+from pishgu_edge.datasets import Windows
+
+__all__ = ["Batch", "SceneBatcher", "Augment", "full_batch"]
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor  # (n, T_in, 2) float32, absolute
+    fut: torch.Tensor  # (n, T_out, 2) float32, absolute
+    frame_index: torch.Tensor  # (n,) long, 0..n_frames-1
+    n_frames: int
+
+
+def _ranges(starts: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """cat(arange(s, s + l) for s, l), vectorised."""
+    total = int(lengths.sum())
+    offs = torch.cumsum(lengths, 0) - lengths
+    return torch.repeat_interleave(starts - offs, lengths) + torch.arange(total)
+
+
+class SceneBatcher:
+    """Iterate over ``windows`` in batches of ``batch_scenes`` whole scenes.
+
+    ``shuffle`` permutes the scenes each pass with ``generator`` (the only source of randomness);
+    the last, smaller batch is kept. ``max_subjects`` (optional) closes a batch early once it holds
+    that many subjects, so one huge scene never makes a giant step.
+    """
+
+    def __init__(self, windows: Windows, batch_scenes: int = 64, shuffle: bool = True,
+                 generator: Optional[torch.Generator] = None, max_subjects: Optional[int] = None):
+        if batch_scenes < 1:
+            raise ValueError(f"batch_scenes must be >= 1, got {batch_scenes}")
+        if windows.n_scenes == 0:
+            raise ValueError("no scenes to batch")
+        self.obs = torch.from_numpy(np.ascontiguousarray(windows.obs, dtype=np.float32))
+        self.fut = torch.from_numpy(np.ascontiguousarray(windows.fut, dtype=np.float32))
+        starts = torch.from_numpy(np.asarray(windows.scene_starts, dtype=np.int64))
+        self.starts, self.sizes = starts[:-1], starts[1:] - starts[:-1]
+        self.batch_scenes, self.shuffle = int(batch_scenes), bool(shuffle)
+        self.generator, self.max_subjects = generator, max_subjects
+        self.n_scenes = windows.n_scenes
+
+    def _groups(self, order: torch.Tensor):
+        if self.max_subjects is None:
+            yield from torch.split(order, self.batch_scenes)
+            return
+        group, count = [], 0
+        for s in order.tolist():
+            n = int(self.sizes[s])
+            if group and (len(group) >= self.batch_scenes or count + n > self.max_subjects):
+                yield torch.tensor(group, dtype=torch.long)
+                group, count = [], 0
+            group.append(s)
+            count += n
+        if group:
+            yield torch.tensor(group, dtype=torch.long)
+
+    def __len__(self) -> int:
+        if self.max_subjects is None:
+            return math.ceil(self.n_scenes / self.batch_scenes)
+        return sum(1 for _ in self._groups(torch.arange(self.n_scenes)))
+
+    def batch_of(self, scenes: torch.Tensor) -> Batch:
+        sizes = self.sizes[scenes]
+        rows = _ranges(self.starts[scenes], sizes)
+        frame_index = torch.repeat_interleave(torch.arange(len(scenes)), sizes)
+        return Batch(self.obs[rows], self.fut[rows], frame_index, int(len(scenes)))
+
+    def __iter__(self) -> Iterator[Batch]:
+        if self.shuffle:
+            order = torch.randperm(self.n_scenes, generator=self.generator)
+        else:
+            order = torch.arange(self.n_scenes)
+        for group in self._groups(order):
+            yield self.batch_of(group)
+
+
+def full_batch(windows: Windows) -> Batch:
+    """All scenes of ``windows`` as one batch, in order (for evaluation in eval mode)."""
+    b = SceneBatcher(windows, batch_scenes=max(1, windows.n_scenes), shuffle=False)
+    return b.batch_of(torch.arange(b.n_scenes))
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Scene-level random transforms; see the module docstring. All off = identity."""
+
+    rotate: bool = True
+    reflect: bool = True
+    scale: float = 0.0  # scale factor uniform in [1 - scale, 1 + scale]
+    translate: float = 0.0  # sigma of a normal shift per axis
+    noise: float = 0.0  # sigma of per-coordinate noise on observed positions
+
+    @property
+    def active(self) -> bool:
+        return self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
+
+    def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
+        if not self.active:
+            return batch
+        g, s, dtype = generator, batch.n_frames, batch.obs.dtype
+        # One 2x2 matrix per scene: rotation @ reflection, times scale.
+        theta = torch.rand(s, generator=g, dtype=dtype) * (2 * math.pi) if self.rotate \
+            else torch.zeros(s, dtype=dtype)
+        flip = (torch.rand(s, generator=g, dtype=dtype) < 0.5).to(dtype) if self.reflect \
+            else torch.zeros(s, dtype=dtype)
+        sign = 1.0 - 2.0 * flip  # -1: reflect y before rotating
+        c, sn = torch.cos(theta), torch.sin(theta)
+        m = torch.stack([torch.stack([c, -sn * sign], -1), torch.stack([sn, c * sign], -1)], -2)
+        if self.scale > 0:
+            k = 1.0 + (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.scale
+            m = m * k[:, None, None]
+        shift = torch.randn(s, 2, generator=g, dtype=dtype) * self.translate if self.translate > 0 \
+            else torch.zeros(s, 2, dtype=dtype)
+        fi = batch.frame_index
+        # Scene centre: mean last observed position of its subjects.
+        counts = torch.zeros(s, dtype=dtype).index_add_(0, fi, torch.ones(len(fi), dtype=dtype))
+        centre = torch.zeros(s, 2, dtype=dtype).index_add_(0, fi, batch.obs[:, -1]) / counts[:, None]
+        mi, ci, ti = m[fi], centre[fi][:, None], (centre + shift)[fi][:, None]
+
+        def apply(p):  # p (n, T, 2); row vectors: p' = (p - c) M^T + c + shift
+            return torch.einsum("ntj,nij->nti", p - ci, mi) + ti
+
+        obs, fut = apply(batch.obs), apply(batch.fut)
+        if self.noise > 0:
+            obs = obs + torch.randn(obs.shape, generator=g, dtype=dtype) * self.noise
+        return Batch(obs, fut, fi, s)

@@ -1,0 +1,61 @@
+"""`python -m export import-paper`: the authors' seven checkpoints -> bundled `<split>-paper.onnx` files."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pishgu_edge.card import ModelSpec
+from pishgu_edge.domains import get_domain
+from pishgu_edge.registry import MODELS_DIR
+
+from .checkpoints import PAPER_CHECKPOINTS, load_paper_checkpoint
+from .model import count_parameters
+from .onnx_export import export
+
+SOURCE = ("weights released by the Pishgu authors (Noghre, Katariya et al., ICCPS 2023), "
+          "file {file}; imported onto pishgu-edge's faithful module and exported by `python -m export import-paper`")
+LICENCE = "Apache-2.0 (the authors' weights; see NOTICE)"
+COORDINATES = {
+    "eth_ucy": "ETH/UCY world frame of the Social-GAN release, metres; the network sees absolute coordinates, "
+               "so it is only valid in that frame",
+    "virat": "ActEV/VIRAT image pixels (high-angle camera), as in the authors' data; absolute coordinates",
+    "ngsim": "NGSIM as preprocessed for CS-LSTM (local road frame); 10 Hz, 1.5 s -> 2.5 s; useless in any other "
+             "frame (ADE 16.7 m on CommonRoad US-101)",
+}
+
+
+def paper_spec(name: str, file: str, parameters: int) -> ModelSpec:
+    domain = get_domain(name)
+    kind = "ngsim" if name == "ngsim" else "virat" if name == "virat" else "eth_ucy"
+    return ModelSpec(
+        name=f"{name}-paper", domain=name, t_in=domain.t_in, t_out=domain.t_out, fps=domain.fps,
+        units=domain.units, coordinates=COORDINATES[kind], source=SOURCE.format(file=file), licence=LICENCE,
+        parameters=parameters, variant="paper",
+        data={"eth_ucy": f"ETH/UCY leave-one-out, tested on {name}", "virat": "ActEV/VIRAT",
+              "ngsim": "NGSIM (CS-LSTM preprocessing)"}[kind],
+        split=name if kind == "eth_ucy" else "",
+        notes="faithful to the release: absolute coordinates, zero first step, leaky ReLU on the output")
+
+
+def import_paper(checkpoints: Path, out: Path = MODELS_DIR) -> dict:
+    """Export every checkpoint found in `checkpoints`; returns {name: parity report}."""
+    reports = {}
+    for name in PAPER_CHECKPOINTS:
+        path = checkpoints / f"{name}.pt"
+        model = load_paper_checkpoint(path)
+        spec = paper_spec(name, path.name, count_parameters(model))
+        reports[spec.name] = export(model, spec, out / f"{spec.name}.onnx")
+    return reports
+
+
+def add_cli(sub) -> None:
+    parser = sub.add_parser("import-paper", help="export the authors' checkpoints as bundled -paper models")
+    parser.add_argument("--checkpoints", type=Path, default=Path("../shared/reference/official_checkpoints"))
+    parser.add_argument("--out", type=Path, default=MODELS_DIR)
+    parser.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    for name, report in import_paper(args.checkpoints, args.out).items():
+        print(f"{name}: onnxruntime vs torch max abs {report['abs']:.2e}, relative {report['rel']:.2e}")
+    return 0

@@ -1,0 +1,17 @@
+"""Errors a caller can cause. All derive from ``PishguError``, itself a ``ValueError``."""
+
+
+class PishguError(ValueError):
+    """Base class: the caller gave something the runtime cannot use."""
+
+
+class InputError(PishguError):
+    """Positions, detections or timestamps that are malformed (shape, dtype, NaN, order)."""
+
+
+class ModelError(PishguError):
+    """A model name or file that cannot be loaded or does not follow the ONNX contract."""
+
+
+class DataError(PishguError):
+    """A data file (Social-GAN text, MOT tracker output, US-101 CSV) that cannot be read."""

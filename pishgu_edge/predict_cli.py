@@ -1,0 +1,451 @@
+"""``pishgu-edge predict``: tracker output in, predicted paths out (CSV, optionally a PNG).
+
+The input file is read whole, its rows grouped by frame, and the frames fed in order into a
+:class:`~pishgu_edge.tracks.TrackStream` (``Predictor.stream``), exactly as a live tracker would
+feed it: the stream resamples every track by time onto the model's grid and predicts all ready
+tracks of a model step in one call.
+
+Input formats
+-------------
+``mot``
+    MOTChallenge tracker output, ``frame, id, left, top, width, height, ...`` (comma
+    separated); a track's position is its box's bottom centre (``--anchor bottom``, the ground
+    contact point) or centre (``--anchor center``), in pixels.
+``sgan``
+    Social-GAN text (ETH/UCY): ``frame id x y``, whitespace separated.
+``auto`` (default)
+    Picked from the first non-blank line (commas and >= 6 fields: mot; 4 fields: sgan).
+
+Time
+----
+A row's timestamp is ``frame / (frame_step * fps_in)`` seconds: frame ids advance by
+``frame_step`` per input frame, input frames come at ``fps_in`` per second.
+Defaults: mot ``--fps-in 30 --frame-step 1`` (video frame numbers); sgan ``--fps-in 2.5
+--frame-step auto`` (the most common difference between consecutive distinct frame ids: 10 in
+the ETH/UCY release, whose frame ids step by 10 at 2.5 FPS). ``--start`` / ``--stop`` keep the
+rows with ``start <= timestamp <= stop``.
+
+Output
+------
+CSV with header ``time,frame,track_id,step,t_pred,x,y,observed``: one row per written
+prediction instant, track and predicted step. ``time`` is the model-grid instant the prediction
+is made at (seconds, the stream's ``StreamResult.time``), ``frame`` the input frame id whose
+update produced it, ``step`` 1..T_out, ``t_pred`` the instant of that predicted point
+(``time + step / model fps``), ``x, y`` the predicted position in the input's units, ``observed``
+how many real (not padded) samples the track's window held. Rows are ordered by time, track id,
+step.
+
+``--emit step`` (default) writes each model step's prediction once (the last one the stream
+produced for that step); ``--emit frame`` writes the current prediction at every input frame
+(repeating it between model steps). ``--every K`` keeps every K-th model step (or input frame)
+counted from the first.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .datasets import TrackRows, read_mot, read_sgan
+from .errors import DataError, InputError, PishguError
+
+__all__ = ["FORMATS", "detect_format", "read_tracks", "auto_frame_step", "TimeMap", "Emission",
+           "stream_predictions", "write_csv", "plot_predictions", "add_cli", "run"]
+
+FORMATS = ("auto", "mot", "sgan")
+#: per format: (fps_in, frame_step) defaults; "auto" frame step = most common id difference
+FORMAT_DEFAULTS: Dict[str, Tuple[float, Union[int, str]]] = {"mot": (30.0, 1), "sgan": (2.5, "auto")}
+CSV_HEADER = ("time", "frame", "track_id", "step", "t_pred", "x", "y", "observed")
+
+
+# --------------------------------------------------------------------------------------------
+# Input
+# --------------------------------------------------------------------------------------------
+def detect_format(path: Union[str, Path]) -> str:
+    """'mot' or 'sgan' from the first non-blank line of ``path``; DataError otherwise."""
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such file (expected MOTChallenge tracker output or Social-GAN text)")
+    try:
+        with open(p, "r", encoding="utf-8", errors="replace") as fh:
+            first = next((t.strip() for t in fh if t.strip()), "")
+    except OSError as e:
+        raise DataError(f"{p}: cannot open: {e.strerror or e}") from None
+    if not first:
+        raise DataError(f"{p}: empty file; expected MOTChallenge tracker output or Social-GAN text")
+
+    def numeric(fields: Sequence[str]) -> bool:
+        try:
+            for f in fields:
+                float(f)
+        except ValueError:
+            return False
+        return True
+
+    commas = [f.strip() for f in first.split(",")]
+    if len(commas) >= 6 and numeric(commas[:6]):
+        return "mot"
+    ws = first.split()
+    if "," not in first and len(ws) == 4 and numeric(ws):
+        return "sgan"
+    raise DataError(f"{p}:1: unknown format; expected MOTChallenge 'frame, id, left, top, width, height, ...' "
+                    f"or Social-GAN 'frame id x y', got {first[:80]!r} (or pass --format)")
+
+
+def read_tracks(path: Union[str, Path], fmt: str = "auto", anchor: str = "bottom") -> Tuple[TrackRows, str]:
+    """Read ``path`` as ``fmt`` ('auto', 'mot' or 'sgan'); returns (rows, the format used)."""
+    if fmt not in FORMATS:
+        raise DataError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fmt == "auto":
+        fmt = detect_format(path)
+    rows = read_mot(path, anchor=anchor) if fmt == "mot" else read_sgan(path)
+    if len(rows) == 0:
+        raise DataError(f"{path}: no rows; expected {'MOTChallenge tracker output' if fmt == 'mot' else 'Social-GAN text'}")
+    return rows, fmt
+
+
+def auto_frame_step(frames: np.ndarray) -> int:
+    """The most common difference between consecutive distinct frame ids (the smallest on a tie);
+    1 for a single frame."""
+    uniq = np.unique(np.asarray(frames, dtype=np.int64))
+    if uniq.size < 2:
+        return 1
+    d, counts = np.unique(np.diff(uniq), return_counts=True)
+    return int(d[np.argmax(counts)])  # argmax takes the first maximum: the smallest difference
+
+
+class TimeMap(NamedTuple):
+    """timestamp = frame / (frame_step * fps_in) seconds."""
+
+    fps_in: float
+    frame_step: int
+
+    def seconds(self, frame: Union[int, np.ndarray]) -> Union[float, np.ndarray]:
+        return np.asarray(frame, dtype=np.float64) / (self.frame_step * self.fps_in)
+
+    def describe(self) -> str:
+        return (f"frame ids step by {self.frame_step} at {self.fps_in:g} FPS "
+                f"({1.0 / (self.frame_step * self.fps_in):.6g} s per frame id)")
+
+
+def _time_map(fmt: str, rows: TrackRows, fps_in: Optional[float], frame_step: Union[None, int, str]) -> TimeMap:
+    d_fps, d_step = FORMAT_DEFAULTS[fmt]
+    fps = d_fps if fps_in is None else fps_in
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise InputError(f"--fps-in must be a positive number (input frames per second), got {fps!r}")
+    step: Union[int, str] = d_step if frame_step is None else frame_step
+    if step == "auto":
+        step = auto_frame_step(rows.frame)
+    elif isinstance(step, str):
+        try:
+            step = int(step)
+        except ValueError:
+            raise InputError(f"--frame-step must be a positive integer or 'auto', got {step!r}") from None
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+        raise InputError(f"--frame-step must be a positive integer or 'auto', got {step!r}")
+    return TimeMap(float(fps), int(step))
+
+
+# --------------------------------------------------------------------------------------------
+# Streaming
+# --------------------------------------------------------------------------------------------
+class Emission(NamedTuple):
+    """One written prediction: the stream's result and the input frame whose update produced it."""
+
+    frame: int
+    result: Any  # pishgu_edge.tracks.StreamResult
+
+
+def _frames(rows: TrackRows) -> Iterator[Tuple[int, np.ndarray, np.ndarray]]:
+    """(frame id, track ids (n,), xy (n, 2)) per distinct frame id, in increasing order."""
+    order = np.lexsort((rows.line, rows.frame))
+    f = rows.frame[order]
+    cuts = np.flatnonzero(np.diff(f)) + 1
+    for sl in np.split(np.arange(f.size), cuts):
+        idx = order[sl]
+        yield int(rows.frame[idx[0]]), rows.track[idx], rows.xy[idx]
+
+
+def stream_predictions(stream, rows: TrackRows, time_map: TimeMap, emit: str = "step", every: int = 1,
+                       scale: float = 1.0) -> Iterator[Emission]:
+    """Feed ``rows`` frame by frame into ``stream`` (a TrackStream) and yield what to write.
+
+    ``emit="step"``: one Emission per model step with predictions (the stream's last result for
+    that step), keeping steps whose grid index from the first timestamp is a multiple of
+    ``every``. ``emit="frame"``: the current result at every input frame with predictions,
+    keeping input frames whose index is a multiple of ``every``. Positions are multiplied by
+    ``scale`` before they enter the stream (predictions stay in the stream's units).
+    Errors of an update are re-raised naming the frame.
+    """
+    if emit not in ("step", "frame"):
+        raise InputError(f"emit must be 'step' or 'frame', got {emit!r}")
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise InputError(f"--every must be a positive integer, got {every!r}")
+    origin: Optional[float] = None
+    pending: Optional[Emission] = None
+    pending_k = 0
+    for i, (frame, ids, xy) in enumerate(_frames(rows)):
+        t = float(time_map.seconds(frame))
+        if origin is None:
+            origin = t
+        try:
+            result = stream.update_arrays(t, ids, xy * scale if scale != 1.0 else xy)
+        except PishguError as e:
+            raise type(e)(f"{rows.source}: frame {frame} (t = {t:.6g} s): {e}") from None
+        if emit == "frame":
+            if i % every == 0 and len(result):
+                yield Emission(frame, result)
+            continue
+        k = int(round((result.time - origin) * stream.fps))
+        if pending is not None and k != pending_k:
+            if pending_k % every == 0 and len(pending.result):
+                yield pending
+            pending = None
+        if pending is None or pending.result is not result:
+            pending, pending_k = Emission(frame, result), k
+    if pending is not None and pending_k % every == 0 and len(pending.result):
+        yield pending
+
+
+def _fmt(v: float, decimals: int) -> str:
+    s = f"{v:.{decimals}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0.0 else s
+
+
+def _rows_of(em: Emission, scale: float) -> Iterator[List[str]]:
+    r = em.result
+    order = sorted(range(len(r.ids)), key=lambda i: (str(type(r.ids[i])), r.ids[i]))
+    time = _fmt(r.time, 6)
+    t_pred = [_fmt(t, 6) for t in r.times]
+    pos = r.positions.astype(np.float64) / scale if scale != 1.0 else r.positions
+    for i in order:
+        tid, obs = str(r.ids[i]), str(int(r.observed[i]))
+        for j in range(pos.shape[1]):
+            yield [time, str(em.frame), tid, str(j + 1), t_pred[j], _fmt(float(pos[i, j, 0]), 4),
+                   _fmt(float(pos[i, j, 1]), 4), obs]
+
+
+def write_csv(emissions, out, scale: float = 1.0, keep: Optional[List[Emission]] = None) -> Tuple[int, int]:
+    """Write ``emissions`` as CSV to ``out`` (a text file object); returns (rows, emissions).
+    Appends each emission to ``keep`` when given (for a plot)."""
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(CSV_HEADER)
+    n_rows = n_em = 0
+    for em in emissions:
+        for row in _rows_of(em, scale):
+            w.writerow(row)
+            n_rows += 1
+        n_em += 1
+        if keep is not None:
+            keep.append(em)
+    return n_rows, n_em
+
+
+# --------------------------------------------------------------------------------------------
+# Plot
+# --------------------------------------------------------------------------------------------
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError:
+        raise PishguError("--plot needs matplotlib, an optional dependency: pip install matplotlib") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_predictions(rows: TrackRows, time_map: TimeMap, emissions: Sequence[Emission], out: Union[str, Path],
+                     scale: float = 1.0, units: str = "", image_coords: bool = False, title: str = "") -> Path:
+    """Draw every track of ``rows`` (solid, one colour per track, a dot at its end) and every
+    prediction of ``emissions`` (dashed, from the track's position at the prediction instant) to
+    ``out`` (PNG). ``image_coords`` flips the y axis (pixels, y down)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8.0, 6.0))
+    cmap = plt.get_cmap("tab10")
+    t_all = time_map.seconds(rows.frame)
+    tracks = np.unique(rows.track)
+    colour = {int(tid): cmap(i % 10) for i, tid in enumerate(tracks)}
+    paths: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
+    for tid in tracks.tolist():
+        m = rows.track == tid
+        o = np.argsort(t_all[m], kind="stable")
+        t, xy = t_all[m][o], rows.xy[m][o]
+        paths[tid] = (t, xy)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour[tid], lw=1.4, alpha=0.9)
+        ax.plot(xy[-1, 0], xy[-1, 1], "o", color=colour[tid], ms=3)
+    first = True
+    for em in emissions:
+        r = em.result
+        pos = r.positions.astype(np.float64) / scale
+        for i, tid in enumerate(r.ids):
+            c = colour.get(tid, "k")
+            path = paths.get(tid)
+            if path is not None and path[0][0] <= r.time <= path[0][-1]:
+                x0 = [np.interp(r.time, path[0], path[1][:, 0]), np.interp(r.time, path[0], path[1][:, 1])]
+                line = np.vstack([x0, pos[i]])
+            else:
+                line = pos[i]
+            ax.plot(line[:, 0], line[:, 1], "--", color=c, lw=1.0, alpha=0.75,
+                    label="predicted" if first else None)
+            first = False
+    ax.plot([], [], "-", color="0.3", label="track")
+    ax.set_aspect("equal", adjustable="datalim")
+    if image_coords:
+        ax.invert_yaxis()
+    if units:
+        ax.set_xlabel(f"x [{units}]")
+        ax.set_ylabel(f"y [{units}]")
+    if title:
+        ax.set_title(title, fontsize=10)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    try:
+        fig.savefig(out, dpi=100)
+    except OSError as e:
+        raise PishguError(f"{out}: cannot write plot: {e.strerror or e}") from None
+    finally:
+        plt.close(fig)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _frame_step(text: str) -> Union[int, str]:
+    return "auto" if text == "auto" else _positive_int(text)
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """Register ``predict`` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "predict", help="predict the paths in a tracker output file (MOT or Social-GAN) -> CSV",
+        description="Feed tracker output (MOTChallenge 'frame, id, left, top, width, height, ...' or "
+                    "Social-GAN 'frame id x y') frame by frame into a model's streaming front end and "
+                    "write the predicted paths as CSV: time, frame, track_id, step, t_pred, x, y, observed. "
+                    "Timestamps are frame / (frame_step * fps_in) seconds.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--model", required=True, help="bundled model name (see `pishgu-edge info`), domain, or .onnx path")
+    p.add_argument("--input", required=True, help="tracker output file")
+    p.add_argument("--out", required=True, help="CSV to write ('-' for stdout)")
+    p.add_argument("--format", choices=FORMATS, default="auto",
+                   help="input format; auto picks it from the first line")
+    p.add_argument("--fps-in", type=_positive_float, default=None,
+                   help="input frames per second (default: mot 30, sgan 2.5)")
+    p.add_argument("--frame-step", type=_frame_step, default=None,
+                   help="frame-id increment per input frame, or 'auto' (most common difference between "
+                        "consecutive frame ids) (default: mot 1, sgan auto = 10 for ETH/UCY)")
+    p.add_argument("--anchor", choices=("bottom", "center"), default="bottom",
+                   help="MOT box point tracked: bottom centre (ground contact) or centre")
+    p.add_argument("--scale", type=_positive_float, default=1.0,
+                   help="multiply input coordinates by this to get the model's units (e.g. metres per pixel); "
+                        "predictions are written back in the input's units")
+    p.add_argument("--start", type=float, default=None, metavar="SECONDS",
+                   help="ignore rows before this timestamp")
+    p.add_argument("--stop", type=float, default=None, metavar="SECONDS",
+                   help="ignore rows after this timestamp")
+    p.add_argument("--emit", choices=("step", "frame"), default="step",
+                   help="write each model step's prediction once (step) or the current prediction at every "
+                        "input frame (frame)")
+    p.add_argument("--every", type=_positive_int, default=1, metavar="K",
+                   help="write only every K-th model step (--emit step) or input frame (--emit frame)")
+    p.add_argument("--min-history", type=_positive_int, default=None, metavar="N",
+                   help="samples a track needs before it is predicted, 1..T_in (default T_in: a full window)")
+    p.add_argument("--pad", choices=("velocity", "repeat"), default="velocity",
+                   help="how windows shorter than T_in are completed (with --min-history)")
+    p.add_argument("--max-gap", type=_positive_float, default=None, metavar="SECONDS",
+                   help="longest gap in a track that is interpolated; longer restarts it (default 3 model steps)")
+    p.add_argument("--plot", metavar="OUT.png", help="draw tracks and predictions (needs matplotlib)")
+    p.add_argument("--threads", type=_positive_int, default=1, metavar="N", help="onnxruntime intra-op threads")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """``pishgu-edge predict``; raises PishguError on bad input (the CLI prints it, exit 2)."""
+    from .predictor import Predictor  # lazy: onnxruntime only when predicting
+
+    if args.plot:
+        _pyplot()  # fail before the work
+    for name in ("start", "stop"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise InputError(f"--{name} must be a finite number of seconds, got {v!r}")
+    if args.start is not None and args.stop is not None and args.start > args.stop:
+        raise InputError(f"--start {args.start:g} is after --stop {args.stop:g}")
+    rows, fmt = read_tracks(args.input, args.format, args.anchor)
+    time_map = _time_map(fmt, rows, args.fps_in, args.frame_step)
+    t = time_map.seconds(rows.frame)
+    if args.start is not None or args.stop is not None:
+        lo = -math.inf if args.start is None else args.start
+        hi = math.inf if args.stop is None else args.stop
+        m = (t >= lo) & (t <= hi)
+        if not m.any():
+            raise DataError(f"{args.input}: no rows between --start {args.start} and --stop {args.stop} s "
+                            f"(the file spans {t.min():.6g} .. {t.max():.6g} s with {time_map.describe()})")
+        rows = TrackRows(rows.frame[m], rows.track[m], rows.xy[m], rows.line[m], rows.source)
+    predictor = Predictor(args.model, threads=args.threads)
+    spec = predictor.spec
+    if args.min_history is not None and args.min_history > spec.t_in:
+        raise InputError(f"--min-history {args.min_history} exceeds the model's T_in = {spec.t_in}")
+    options: Dict[str, Any] = {"pad": args.pad}
+    if args.min_history is not None:
+        options["min_history"] = args.min_history
+    if args.max_gap is not None:
+        options["max_gap"] = args.max_gap
+    stream = predictor.stream(**options)
+    emissions = stream_predictions(stream, rows, time_map, emit=args.emit, every=args.every, scale=args.scale)
+    keep: Optional[List[Emission]] = [] if args.plot else None
+    to_stdout = args.out == "-"
+    log = sys.stderr if to_stdout else sys.stdout
+    if to_stdout:
+        n_rows, n_em = write_csv(emissions, sys.stdout, args.scale, keep)
+    else:
+        try:
+            fh = open(args.out, "w", encoding="utf-8", newline="")
+        except OSError as e:
+            raise PishguError(f"{args.out}: cannot write CSV: {e.strerror or e}") from None
+        with fh:
+            n_rows, n_em = write_csv(emissions, fh, args.scale, keep)
+    n_frames = int(np.unique(rows.frame).size)
+    n_tracks = int(np.unique(rows.track).size)
+    print(f"read {len(rows)} rows, {n_frames} frames, {n_tracks} tracks from {args.input} ({fmt}, "
+          f"{time_map.describe()})", file=log)
+    print(f"model {spec.name}: {spec.t_in} -> {spec.t_out} steps at {spec.fps:g} Hz ({spec.units}); "
+          f"wrote {n_rows} rows ({n_em} predictions) to {args.out}", file=log)
+    if n_em == 0:
+        print(f"note: no track had {options.get('min_history', spec.t_in)} samples at {spec.fps:g} Hz; "
+              "nothing predicted (try --min-history or check --fps-in / --frame-step)", file=log)
+    if args.plot:
+        units = spec.units if args.scale == 1.0 else ("px" if fmt == "mot" else "")
+        out = plot_predictions(rows, time_map, keep or [], args.plot, scale=args.scale, units=units,
+                               image_coords=(fmt == "mot"),
+                               title=f"{spec.name} on {Path(args.input).name}")
+        print(f"plot written to {out}", file=log)
+    return 0

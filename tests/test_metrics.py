@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from pishgu_edge.errors import InputError
+from pishgu_edge.metrics import ade, constant_velocity, displacement, fde, horizon_step, rmse_at
+
+
+def test_ade_fde_known_values():
+    true = np.zeros((2, 3, 2))
+    pred = np.zeros((2, 3, 2))
+    pred[0, :, 0] = [3, 0, 6]  # errors 3, 0, 6
+    pred[1, :, 1] = [0, 4, 8]  # errors 0, 4, 8
+    assert ade(pred, true) == pytest.approx(21 / 6)
+    assert fde(pred, true) == pytest.approx(7.0)
+    pred[1, 2] = [3, 4]
+    assert fde(pred, true) == pytest.approx(5.5)
+    np.testing.assert_allclose(displacement(pred, true), [[3, 0, 6], [0, 4, 5]])
+    # one subject, (T, 2)
+    assert ade(pred[0], true[0]) == pytest.approx(3.0)
+    assert isinstance(ade(pred, true), float)
+
+
+def test_rmse_at():
+    t = np.zeros((2, 25, 2), np.float32)
+    p = np.zeros_like(t)
+    p[0, 4] = [3, 4]  # 5 m at step 5 = 0.5 s
+    p[1, 4] = [0, 1]
+    p[:, 24, 0] = 2.0
+    assert rmse_at(p, t, 10.0, 0.5) == pytest.approx(np.sqrt((25 + 1) / 2))
+    assert rmse_at(p, t, 10.0, [0.5, 1.0, 2.5]) == pytest.approx([np.sqrt(13), 0.0, 2.0])
+    assert horizon_step(10.0, 2.5, 25) == 24 and horizon_step(2.5, 4.8, 12) == 11
+    for bad in (0.0, 0.05, 2.6, 0.45):
+        with pytest.raises(InputError, match="horizon"):
+            rmse_at(p, t, 10.0, bad)
+    with pytest.raises(InputError, match="fps"):
+        rmse_at(p, t, 0.0, 0.5)
+
+
+@pytest.mark.parametrize("pred, true, match", [
+    (np.zeros((2, 3, 2)), np.zeros((2, 4, 2)), "differs"),
+    (np.zeros((2, 3, 3)), np.zeros((2, 3, 3)), r"\(N, T, 2\)"),
+    (np.zeros((2,)), np.zeros((2,)), r"\(N, T, 2\)"),
+    (np.zeros((0, 3, 2)), np.zeros((0, 3, 2)), "no samples"),
+    (np.full((1, 3, 2), np.nan), np.zeros((1, 3, 2)), "pred holds NaN"),
+    (np.zeros((1, 3, 2)), np.full((1, 3, 2), np.inf), "true holds NaN"),
+])
+def test_metric_validation(pred, true, match):
+    for fn in (ade, fde):
+        with pytest.raises(InputError, match=match):
+            fn(pred, true)
+    with pytest.raises(InputError, match=match):
+        rmse_at(pred, true, 2.5, 0.4)
+
+
+def test_constant_velocity():
+    obs = np.array([[[0, 0], [1, 2], [2, 4]], [[5, 5], [5, 5], [5, 5]]], np.float32)
+    cv = constant_velocity(obs, 3)
+    assert cv.dtype == np.float32 and cv.shape == (2, 3, 2)
+    np.testing.assert_allclose(cv[0], [[3, 6], [4, 8], [5, 10]])
+    np.testing.assert_allclose(cv[1], 5.0)
+    assert constant_velocity(obs.astype(np.float64), 1).dtype == np.float64
+    assert constant_velocity(obs[0], 2).shape == (2, 2)
+    for bad in (np.zeros((2, 1, 2)), np.zeros((2, 3, 3)), np.zeros(4)):
+        with pytest.raises(InputError, match="T_in >= 2"):
+            constant_velocity(bad, 3)
+    for t_out in (0, -1, 2.5, True):
+        with pytest.raises(InputError, match="t_out"):
+            constant_velocity(obs, t_out)
+
+
+@settings(max_examples=40, deadline=None)
+@given(hnp.arrays(np.float64, st.tuples(st.integers(1, 5), st.integers(2, 6), st.just(2)),
+                  elements=st.floats(-100, 100)),
+       st.floats(-3, 3), st.floats(-3, 3), st.integers(1, 8))
+def test_cv_exact_on_linear_motion(start, vx, vy, t_out):
+    # a subject moving at constant velocity is predicted exactly; metrics are >= 0, FDE of a
+    # shifted prediction equals the shift
+    t_in = start.shape[1]
+    v = np.array([vx, vy])
+    k = np.arange(t_in + t_out)[:, None]
+    track = start[:, :1, :] + k * v
+    pred = constant_velocity(track[:, :t_in], t_out)
+    np.testing.assert_allclose(pred, track[:, t_in:], atol=1e-9)
+    assert ade(pred, track[:, t_in:]) == pytest.approx(0.0, abs=1e-6)
+    assert fde(pred + np.array([3.0, 4.0]), track[:, t_in:]) == pytest.approx(5.0)

@@ -1,0 +1,67 @@
+"""The torch model: faithful to the authors' release, one frame never sees another."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+torch = pytest.importorskip("torch")
+from export.checkpoints import PAPER_CHECKPOINTS, load_paper_checkpoint  # noqa: E402
+from export.model import Pishgu, PishguConfig, count_parameters  # noqa: E402
+
+
+@pytest.mark.parametrize("t_in,t_out,expected", [(8, 12, 107_905), (15, 25, 132_759)])
+def test_parameter_counts(t_in, t_out, expected):
+    assert count_parameters(Pishgu(PishguConfig.paper(t_in, t_out))) == expected
+    assert count_parameters(Pishgu(PishguConfig.edge(t_in, t_out))) == expected  # same network, other frame
+
+
+@pytest.mark.parametrize("name", PAPER_CHECKPOINTS)
+def test_paper_checkpoints_reproduce_authors_outputs(shared, name):
+    model = load_paper_checkpoint(shared / "reference" / "official_checkpoints" / f"{name}.pt")
+    ref = np.load(shared / "reference" / "official_outputs.npz")
+    sizes = sorted(int(k.split("/n")[1].split("/")[0]) for k in ref.files if k.startswith(f"{name}/") and
+                   k.endswith("/future"))
+    assert sizes == [1, 2, 5, 17, 64, 158]
+    for n in sizes:
+        with torch.no_grad():
+            got = model(torch.from_numpy(ref[f"{name}/n{n}/positions"])).numpy()
+        want = ref[f"{name}/n{n}/future"]
+        assert np.abs(got - want).max() <= 1e-5 * max(1.0, np.abs(want).max()), (name, n)
+
+
+def _random_model(seed=0, **config):
+    torch.manual_seed(seed)
+    return Pishgu(PishguConfig(**config)).eval()
+
+
+def test_frames_in_a_batch_stay_separate():
+    model = _random_model(frame="heading", cv_residual=True)
+    rng = np.random.default_rng(0)
+    a, b = (torch.from_numpy(rng.normal(size=(k, 8, 2)).astype(np.float32).cumsum(1)) for k in (3, 5))
+    with torch.no_grad():
+        joint = model(torch.cat([a, b]), torch.tensor([0] * 3 + [1] * 5), 2)
+        alone = torch.cat([model(a), model(b)])
+        mixed = model(torch.cat([a, b]))  # one frame of 8: neighbours matter
+    assert torch.allclose(joint, alone, atol=1e-5)
+    assert (mixed - alone).abs().max() > 1e-5
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 12), seed=st.integers(0, 2**16), frame=st.sampled_from(["absolute", "last", "heading"]))
+def test_permuting_subjects_permutes_predictions(n, seed, frame):
+    model = _random_model(frame=frame)
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy(rng.normal(0, 3, (n, 8, 2)).astype(np.float32).cumsum(1))
+    perm = torch.from_numpy(rng.permutation(n))
+    with torch.no_grad():
+        assert torch.allclose(model(x)[perm], model(x[perm]), atol=1e-4)
+
+
+def test_heading_frame_is_rotation_equivariant():
+    model = _random_model(frame="heading", cv_residual=True, output_activation=False)
+    rng = np.random.default_rng(1)
+    x = torch.from_numpy(rng.normal(0, 1, (6, 8, 2)).astype(np.float32).cumsum(1))
+    angle = 0.7
+    rot = torch.tensor([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]], dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.allclose(model(x @ rot.T), model(x) @ rot.T, atol=1e-4)

@@ -1,0 +1,182 @@
+"""The torch-free runtime: bundled models, the mapping form, n = 0 / 1, and every bad input."""
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from pishgu_edge import InputError, ModelError, PishguError, Predictor, list_models
+from pishgu_edge.registry import bundled_models, default_model
+
+PAPER = ("eth-paper", "hotel-paper", "univ-paper", "zara1-paper", "zara2-paper", "virat-paper", "ngsim-paper")
+
+
+def _walk(n, t, seed=0, speed=0.4):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(0, 5, (n, 1, 2)) + np.cumsum(rng.normal(0, speed, (n, t, 2)), 1)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def zara():
+    return Predictor("zara1-paper")
+
+
+def test_import_leaves_torch_unimported():
+    code = "import sys, pishgu_edge; pishgu_edge.Predictor('eth-paper'); print('torch' in sys.modules, " \
+           "'export' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+
+
+def test_bundled_models_and_specs():
+    models = bundled_models()
+    assert set(PAPER) <= set(models)
+    specs = list_models()
+    assert specs["ngsim-paper"].t_in == 15 and specs["ngsim-paper"].t_out == 25 and specs["ngsim-paper"].fps == 10
+    assert specs["ngsim-paper"].parameters == 132_759 and specs["eth-paper"].parameters == 107_905
+    for name in PAPER:
+        spec = specs[name]
+        assert spec.licence.startswith("Apache-2.0") and "Pishgu authors" in spec.source
+        assert spec.domain == name.replace("-paper", "")
+    for domain in ("ngsim", "virat", "eth", "hotel", "univ", "zara1", "zara2"):
+        assert Predictor(domain).spec.name == default_model(domain)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 158])
+def test_shapes_for_any_n(zara, n):
+    x = _walk(n, 8)
+    future = zara.predict(x)
+    assert future.shape == (n, 12, 2) and future.dtype == np.float32 and np.isfinite(future).all()
+
+
+def test_single_subject_and_mapping_agree(zara):
+    x = _walk(3, 8)
+    batch = zara.predict(x)
+    by_id = zara.predict({"a": x[0], 7: x[1].tolist(), ("b", 2): x[2].astype(np.float64)})
+    assert list(by_id) == ["a", 7, ("b", 2)]
+    for i, key in enumerate(by_id):
+        assert np.allclose(by_id[key], batch[i], atol=1e-5)
+    assert zara.predict({}) == {}
+    alone = zara.predict(x[:1])
+    assert not np.allclose(alone, batch[:1], atol=1e-6)  # neighbours matter
+
+
+def test_caller_arrays_are_untouched(zara):
+    x = _walk(4, 8).astype(np.float64)
+    before = x.copy()
+    zara.predict(x)
+    assert np.array_equal(x, before) and x.dtype == np.float64
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.full((2, 8, 2), np.nan, np.float32), "NaN"),
+    (np.where(np.arange(32).reshape(2, 8, 2) == 5, np.inf, 1.0), r"NaN/inf.*\[0\]"),
+    (np.full((2, 8, 2), 1e39), "NaN/inf"),  # finite in float64, not in float32
+    (np.zeros((8, 2)), r"shape \(8, 2\); expected \(n, 8, 2\)"),
+    (np.zeros((2, 7, 2)), r"expected \(n, 8, 2\)"),
+    (np.zeros((2, 8, 3)), r"expected \(n, 8, 2\)"),
+    (np.zeros((1, 2, 8, 2)), "shape"),
+    (np.array([["a"] * 2] * 8)[None], "dtype"),
+    (np.zeros((2, 8, 2), bool), "dtype"),
+    (np.zeros((2, 8, 2), complex), "dtype"),
+    ([[[1, 2]] * 8, [[1, 2]] * 7], "cannot be read|dtype"),
+    (None, "dtype"),
+    ("positions", "dtype"),
+])
+def test_bad_positions_raise_clear_errors(zara, bad, match):
+    with pytest.raises(InputError, match=match):
+        zara.predict(bad)
+
+
+def test_bad_mapping_names_the_track(zara):
+    good = _walk(1, 8)[0]
+    with pytest.raises(InputError, match=r"positions\['bad'\].*shape"):
+        zara.predict({"ok": good, "bad": good[:5]})
+    with pytest.raises(InputError, match=r"positions\[3\].*NaN"):
+        zara.predict({3: np.full((8, 2), np.nan)})
+
+
+def test_wrong_units_are_caught(zara):
+    centimetres = _walk(5, 8, speed=0.5) * 100  # pedestrians at ~100 m/s
+    with pytest.raises(InputError, match="median speed"):
+        zara.predict(centimetres)
+    assert Predictor("zara1-paper", max_speed=float("inf")).predict(centimetres).shape == (5, 12, 2)
+
+
+def test_errors_are_value_errors():
+    assert issubclass(InputError, PishguError) and issubclass(ModelError, ValueError)
+
+
+def test_bad_models(tmp_path):
+    with pytest.raises(ModelError, match="unknown model 'nope'.*eth-paper"):
+        Predictor("nope")
+    with pytest.raises(ModelError, match="does not exist"):
+        Predictor(tmp_path / "missing.onnx")
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x07garbage" * 50)
+    with pytest.raises(ModelError, match="not a loadable ONNX model"):
+        Predictor(corrupt)
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(bundled_models()["eth-paper"].read_bytes()[:5000])
+    with pytest.raises(ModelError, match="not a loadable ONNX model"):
+        Predictor(truncated)
+    with pytest.raises(ModelError, match="threads"):
+        Predictor("eth-paper", threads=0)
+    with pytest.raises(ModelError):
+        Predictor(3.5)
+
+
+def test_foreign_onnx_files_are_rejected(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    from pishgu_edge.card import ModelSpec
+
+    spec = ModelSpec("x", "eth", 8, 12, 2.5, "m", "c", "s", "l", 1)
+
+    def save(name, inputs, outputs, meta=True):
+        nodes = [helper.make_node("Identity", [inputs[0][0]], [o[0]]) for o in outputs]
+        graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info(n, t, s) for n, t, s in inputs],
+                                  [helper.make_tensor_value_info(n, t, s) for n, t, s in outputs])
+        proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+        proto.ir_version = 8
+        if meta:
+            for k, v in spec.to_metadata().items():
+                entry = proto.metadata_props.add()
+                entry.key, entry.value = k, v
+        path = tmp_path / f"{name}.onnx"
+        onnx.save(proto, str(path))
+        return path
+
+    f = TensorProto.FLOAT
+    with pytest.raises(ModelError, match="metadata lacks"):
+        Predictor(save("nometa", [("positions", f, ["n", 8, 2])], [("future", f, ["n", 8, 2])], meta=False))
+    with pytest.raises(ModelError, match="expected one input 'positions'"):
+        Predictor(save("names", [("x", f, ["n", 8, 2])], [("future", f, ["n", 8, 2])]))
+    with pytest.raises(ModelError, match=r"'future' is tensor\(float\) \['n', 8, 2\]; expected .*\[n, 12, 2\]"):
+        Predictor(save("shape", [("positions", f, ["n", 8, 2])], [("future", f, ["n", 8, 2])]))
+    with pytest.raises(ModelError, match=r"tensor\(double\)"):
+        Predictor(save("dtype", [("positions", TensorProto.DOUBLE, ["n", 8, 2])],
+                       [("future", TensorProto.DOUBLE, ["n", 12, 2])]))
+
+
+def test_concurrent_predict_calls_are_safe(zara):
+    frames = [_walk(k + 1, 8, seed=k) for k in range(8)]
+    expected = [zara.predict(f) for f in frames]
+    errors = []
+
+    def worker(offset):
+        try:
+            for i in range(40):
+                k = (i + offset) % len(frames)
+                assert np.array_equal(zara.predict(frames[k]), expected[k])
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(j,)) for j in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors

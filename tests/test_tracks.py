@@ -1,0 +1,582 @@
+"""TrackStream: resampling, gaps, eviction, bounds, bad input, threads. Fast, numpy stand-ins only."""
+import math
+import threading
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pishgu_edge.errors import InputError, ModelError, PishguError
+from pishgu_edge.tracks import COORD_LIMIT, StreamResult, TrackStream
+
+T_IN, T_OUT, FPS = 8, 12, 2.5
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def stand_in(windows):
+    """Deterministic, nonlinear, mixes all rows of the frame (like a GNN), and exactly
+    independent of row order (max is), so equality checks are meaningful."""
+    w = np.asarray(windows, dtype=np.float64)
+    assert w.ndim == 3 and w.shape[1:] == (T_IN, 2)
+    vel = w[:, -1] - w[:, -2]
+    bend = 0.1 * np.sin(w.sum(axis=1))  # (n, 2), nonlinear in the whole window
+    crowd = 0.01 * np.tanh(w[:, -1].max(axis=0))  # (2,), shared by the frame
+    steps = np.arange(1, T_OUT + 1)[None, :, None]
+    out = w[:, -1:, :] + steps * (vel + bend + crowd)[:, None, :]
+    return out.astype(np.float32)
+
+
+class Counting:
+    def __init__(self, fn=stand_in):
+        self.fn, self.calls, self.sizes = fn, 0, []
+
+    def __call__(self, windows):
+        assert windows.dtype == np.float32 and windows.flags.c_contiguous
+        self.calls += 1
+        self.sizes.append(len(windows))
+        return self.fn(windows)
+
+
+def make(predict=stand_in, **kw):
+    return TrackStream(predict, T_IN, T_OUT, FPS, **kw)
+
+
+def cv_truth(window):
+    """What stand_in gives for a batch made of this window alone."""
+    return stand_in(np.asarray(window, np.float32)[None])[0]
+
+
+# ------------------------------------------------------------------ streaming equals batch
+coords = st.floats(-1000, 1000, allow_nan=False, width=32)
+
+
+@FAST
+@given(data=st.data(), n_tracks=st.integers(1, 5), steps=st.integers(1, 24),
+       fps=st.sampled_from([2.5, 10.0, 3.0, 7.0]), origin=st.sampled_from([0.0, 17.3, 1.7e9]))
+def test_streaming_equals_batch(data, n_tracks, steps, fps, origin):
+    """Tracks fed on the grid, step by step: each update's predictions are predict_fn on the
+    stacked windows of the ready tracks (one call per frame)."""
+    starts = [data.draw(st.integers(0, steps - 1)) for _ in range(n_tracks)]
+    paths = [np.array(data.draw(st.lists(st.tuples(coords, coords), min_size=steps, max_size=steps)),
+                      dtype=np.float32) for _ in range(n_tracks)]
+    fn = Counting()
+    stream = TrackStream(fn, T_IN, T_OUT, fps, origin=origin)
+    for k in range(steps):
+        present = [i for i in range(n_tracks) if starts[i] <= k]
+        ids = ["t%d" % i for i in present]
+        xy = np.array([paths[i][k] for i in present]).reshape(-1, 2)
+        calls_before = fn.calls
+        res = stream.update_arrays(origin + k / fps, ids, xy)
+        ready = [i for i in present if k - starts[i] + 1 >= T_IN]
+        assert sorted(res.ids) == sorted("t%d" % i for i in ready)
+        assert math.isclose(res.time, origin + k / fps, rel_tol=0, abs_tol=1e-6)
+        if ready:
+            assert fn.calls == calls_before + 1 and fn.sizes[-1] == len(ready)
+            windows = np.stack([paths[i][k - T_IN + 1: k + 1] for i in ready])
+            expect = stand_in(windows)
+            for row, i in enumerate(ready):
+                np.testing.assert_array_equal(res["t%d" % i], expect[row])
+            np.testing.assert_allclose(res.times, origin + (k + np.arange(1, T_OUT + 1)) / fps,
+                                       rtol=0, atol=1e-6)
+            assert (res.observed == T_IN).all()
+        else:
+            assert fn.calls == calls_before and len(res) == 0
+
+
+@settings(max_examples=15, deadline=None)
+@given(x0=coords, y0=coords, vx=st.floats(-3, 3), vy=st.floats(-3, 3),
+       first_frame=st.integers(0, 40), drops=st.sets(st.integers(0, 300), max_size=60))
+def test_30fps_camera_into_2_5fps_model_linear(x0, y0, vx, vy, first_frame, drops):
+    """Linear motion seen by a 30 FPS camera with dropped frames: the 2.5 FPS history is the
+    true positions at grid times, so predictions match predict_fn on the true window."""
+    cam = 30.0
+    stream = make(origin=0.0)
+    seen = 0
+    for f in range(first_frame, first_frame + 300):
+        t = f / cam
+        if f in drops:
+            res = stream.update(t, {})
+        else:
+            res = stream.update(t, {"car": (x0 + vx * t, y0 + vy * t)})
+        assert np.isfinite(res.positions).all()
+        if "car" in res:
+            seen += 1
+            K = round(res.time * FPS)
+            grid_t = (K - T_IN + 1 + np.arange(T_IN)) / FPS
+            truth = np.stack([x0 + vx * grid_t, y0 + vy * grid_t], axis=1)
+            np.testing.assert_allclose(res["car"], cv_truth(truth), atol=2e-3, rtol=1e-5)
+            assert res.time <= t + 1e-9 and t - res.time < 1 / FPS
+    assert seen > 0
+
+
+class Oracle:
+    """Slow, exact (fractions) restatement of the documented semantics for a 30 FPS camera
+    (frame f at f / 30 s) and a 2.5 FPS grid anchored at 0: grid units u = f / 12."""
+
+    def __init__(self, max_gap_u, timeout_u, min_history):
+        self.max_gap_u, self.timeout_u, self.min_history = max_gap_u, timeout_u, min_history
+        self.tracks = {}  # id -> [(u, xy)] detections since the last (re)start
+
+    def update(self, f, dets):
+        u = Fraction(f, 12)
+        self.tracks = {i: d for i, d in self.tracks.items() if d[-1][0] >= u - self.timeout_u}
+        for tid, xy in dets.items():
+            d = self.tracks.get(tid)
+            if d is None or u - d[-1][0] > self.max_gap_u:
+                self.tracks[tid] = d = []
+            d.append((u, np.asarray(xy, dtype=np.float64)))
+        K = math.floor(u)
+        return K, {tid: self.samples(d) for tid, d in self.tracks.items()}
+
+    @staticmethod
+    def samples(d):
+        out = []
+        for k in range(math.ceil(d[0][0]), math.floor(d[-1][0]) + 1):
+            for (ua, pa), (ub, pb) in zip(d, d[1:] + [d[-1]]):
+                if ua == k:
+                    out.append(pa)
+                    break
+                if ua < k < ub:
+                    w = float((k - ua) / (ub - ua))
+                    out.append((1 - w) * pa + w * pb)
+                    break
+        return k if out else None, np.array(out[-T_IN:]).reshape(-1, 2)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 32 - 1), max_gap=st.sampled_from([0.4, 1.0, 1.2]),
+       timeout=st.sampled_from([0.5, 1.2, 3.0]), min_history=st.integers(1, T_IN))
+def test_matches_exact_oracle_on_random_tracks(seed, max_gap, timeout, min_history):
+    """Random tracks that appear, skip frames, vanish and return, through a 30 FPS camera:
+    histories, ready sets and predictions equal an exact restatement of the semantics."""
+    rng = np.random.default_rng(seed)
+    oracle = Oracle(Fraction(str(max_gap)) * Fraction(5, 2), Fraction(str(timeout)) * Fraction(5, 2), min_history)
+    stream = make(max_gap=max_gap, timeout=timeout, min_history=min_history, origin=0.0)
+    f = 0
+    for _ in range(60):
+        f += int(rng.choice([1, 1, 2, 5, 12, 13, 30]))
+        dets = {tid: tuple(rng.normal(size=2) * 10) for tid in range(6) if rng.random() < 0.6}
+        res = stream.update(f / 30, dets)
+        K, tracks = oracle.update(f, dets)
+        assert sorted(stream.track_ids) == sorted(tracks)
+        ready = []
+        for tid, (last_k, hist) in tracks.items():
+            got = stream.history(tid)[1]
+            np.testing.assert_allclose(got, hist, rtol=1e-12, atol=1e-9)
+            if last_k == K and len(hist) >= min_history:
+                ready.append(tid)
+        assert sorted(res.ids) == sorted(ready)
+        if ready:
+            windows = []
+            for tid in ready:
+                hist = tracks[tid][1]
+                assert res.observed[res.ids.index(tid)] == len(hist)
+                h = len(hist)
+                vel = (hist[-1] - hist[0]) / (h - 1) if h > 1 else np.zeros(2)
+                back = hist[0] - np.arange(T_IN - h, 0, -1)[:, None] * vel  # velocity padding
+                windows.append(np.concatenate([back, hist]))
+            expect = stand_in(np.array(windows, dtype=np.float32))
+            for row, tid in enumerate(ready):
+                np.testing.assert_allclose(res[tid], expect[row], rtol=1e-5, atol=1e-4)
+
+
+# ------------------------------------------------------------------ order of detections
+@FAST
+@given(data=st.data(), n=st.integers(1, 12))
+def test_order_of_detections_does_not_matter(data, n):
+    rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
+    ids = list(range(n))
+    a, b = make(), make()
+    for k in range(T_IN + 4):
+        xy = rng.normal(size=(n, 2)) * 10
+        keep = rng.random(n) > 0.2
+        sel = [i for i in ids if keep[i]]
+        perm = rng.permutation(len(sel))
+        ra = a.update(k / FPS, {i: tuple(xy[i]) for i in sel})
+        rb = b.update_arrays(k / FPS, [sel[p] for p in perm], xy[[sel[p] for p in perm]])
+        assert set(ra.ids) == set(rb.ids)
+        for tid in ra.ids:
+            np.testing.assert_array_equal(ra[tid], rb[tid])
+
+
+# ------------------------------------------------------------------ fuzz: bad input never hurts
+class Unhashable:
+    __hash__ = None
+
+
+BAD_KINDS = ["nan", "inf_xy", "big", "shape", "dtype_str", "dtype_bool", "dup", "back", "repeat",
+             "ts_nan", "ts_inf", "ts_str", "ts_bool", "unhashable", "nan_id", "not_mapping",
+             "too_many", "ids_2d", "ragged", "ids_str", "ts_huge_int"]
+
+
+def _bad_call(stream, kind, t, rng):
+    ok_ids, ok_xy = [1, 2], rng.normal(size=(2, 2))
+    if kind == "nan":
+        stream.update(t, {1: (float("nan"), 0.0)})
+    elif kind == "inf_xy":
+        stream.update_arrays(t, ok_ids, np.array([[0.0, np.inf], [1, 1]]))
+    elif kind == "big":
+        stream.update(t, {1: (COORD_LIMIT * 2, 0.0)})
+    elif kind == "shape":
+        stream.update_arrays(t, ok_ids, np.zeros((2, 3)))
+    elif kind == "dtype_str":
+        stream.update(t, {1: ("1.0", "2.0")})
+    elif kind == "dtype_bool":
+        stream.update_arrays(t, ok_ids, np.ones((2, 2), dtype=bool))
+    elif kind == "dup":
+        stream.update_arrays(t, [5, 5], ok_xy)
+    elif kind == "back":
+        stream.update(t - 10.0, {1: (0.0, 0.0)})
+    elif kind == "repeat":
+        stream.update(stream.snapshot()["last_t"], {1: (0.0, 0.0)})
+    elif kind == "ts_nan":
+        stream.update(float("nan"), {})
+    elif kind == "ts_inf":
+        stream.update(float("inf"), {1: (0.0, 0.0)})
+    elif kind == "ts_str":
+        stream.update("12.0", {})
+    elif kind == "ts_bool":
+        stream.update(True, {})
+    elif kind == "unhashable":
+        stream.update_arrays(t, [1, [2]], ok_xy)
+    elif kind == "nan_id":
+        stream.update_arrays(t, [1, float("nan")], ok_xy)
+    elif kind == "not_mapping":
+        stream.update(t, [(1, 2)])
+    elif kind == "too_many":
+        m = stream.max_tracks + 1
+        stream.update_arrays(t, list(range(m)), np.zeros((m, 2)))
+    elif kind == "ids_2d":
+        stream.update_arrays(t, np.zeros((2, 1)), ok_xy)
+    elif kind == "ragged":
+        stream.update(t, {1: (1.0, 2.0), 2: (1.0,)})
+    elif kind == "ids_str":
+        stream.update_arrays(t, "ab", ok_xy)
+    elif kind == "ts_huge_int":
+        stream.update(10 ** 400, {})
+
+
+@settings(max_examples=30, deadline=None)
+@given(data=st.data())
+def test_random_valid_and_invalid_updates(data):
+    rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
+    stream = make(max_tracks=6, min_history=data.draw(st.integers(1, T_IN)),
+                  pad=data.draw(st.sampled_from(["velocity", "repeat"])),
+                  max_gap=data.draw(st.sampled_from([0.3, 0.8, 2.0])), timeout=data.draw(st.sampled_from([0.5, 1.5, 5.0])))
+    t = 0.0
+    stream.update(t, {})  # "back" and "repeat" need a previous timestamp
+    ids_pool = [0, 1, 2, "a", ("t", 3), None, 7.5, frozenset([1]), b"x", 10 ** 30]
+    for _ in range(data.draw(st.integers(1, 40))):
+        if data.draw(st.booleans()):
+            kind = data.draw(st.sampled_from(BAD_KINDS))
+            before = stream.snapshot()
+            with pytest.raises(InputError):
+                _bad_call(stream, kind, t + 1.0, rng)
+            assert stream.snapshot() == before, kind
+        else:
+            t += float(data.draw(st.sampled_from([1 / 30, 0.1, 0.4, 0.4, 0.8, 1.3, 3.0])))
+            k = data.draw(st.integers(0, len(ids_pool)))
+            chosen = list(rng.choice(len(ids_pool), size=k, replace=False))
+            ids = [ids_pool[i] for i in chosen]
+            xy = rng.normal(size=(k, 2)) * 50
+            try:
+                res = stream.update_arrays(t, ids, xy) if data.draw(st.booleans()) else \
+                    stream.update(t, dict(zip(ids, map(tuple, xy))))
+            except PishguError as exc:  # only max_tracks may refuse a valid-looking frame
+                assert k > stream.max_tracks, exc
+                continue
+            assert isinstance(res, StreamResult)
+            assert np.isfinite(res.positions).all() and res.positions.shape == (len(res), T_OUT, 2)
+            assert set(res.ids) <= set(stream.track_ids)  # seen in this model frame, maybe earlier
+            assert len(stream) <= stream.max_tracks and stream.capacity <= stream.max_tracks
+
+
+def test_rejected_update_leaves_state_exactly_and_next_update_works():
+    s = make(min_history=2)
+    for k in range(5):
+        s.update(k / FPS, {"a": (k, 0.0), "b": (0.0, k)})
+    before = s.snapshot()
+    hist = s.history("a")
+    with pytest.raises(InputError, match="not finite"):
+        s.update(5 / FPS, {"a": (5.0, 0.0), "b": (float("nan"), 1.0)})
+    with pytest.raises(InputError, match="strictly increase"):
+        s.update(1.0, {"a": (5.0, 0.0)})
+    with pytest.raises(InputError, match="duplicate track id 'a'"):
+        s.update_arrays(5 / FPS, ["a", "a"], [[1, 2], [3, 4]])
+    with pytest.raises(InputError, match="unhashable"):
+        s.update_arrays(5 / FPS, ["a", {"b": 1}], [[1, 2], [3, 4]])
+    with pytest.raises(InputError, match=r"shape \(n, 2\) = \(1, 2\)"):
+        s.update_arrays(5 / FPS, ["a"], [[1, 2, 3]])
+    with pytest.raises(InputError, match="detection of track 'b'"):
+        s.update(5 / FPS, {"a": (1, 2), "b": 3})
+    assert s.snapshot() == before
+    np.testing.assert_array_equal(s.history("a")[1], hist[1])
+    r = s.update(5 / FPS, {"a": (5.0, 0.0), "b": (0.0, 5.0)})
+    assert set(r.ids) == {"a", "b"}
+
+
+# ------------------------------------------------------------------ gaps, restarts, eviction
+def test_gap_is_interpolated_and_long_gap_restarts():
+    s = make(max_gap=1.0, timeout=10.0, origin=0.0, min_history=1)
+    s.update(0.0, {"p": (0.0, 0.0)})
+    s.update(0.4, {"p": (1.0, 2.0)})
+    s.update(1.2, {"p": (3.0, 6.0)})  # 0.8 s gap: sample at 0.8 interpolated
+    times, pos = s.history("p")
+    np.testing.assert_allclose(times, [0.0, 0.4, 0.8, 1.2])
+    np.testing.assert_allclose(pos, [[0, 0], [1, 2], [2, 4], [3, 6]])
+    s.update(2.6, {"p": (9.0, 9.0)})  # 1.4 s > max_gap: restart from this detection
+    assert len(s.history("p")[0]) == 0  # 2.6 is off the grid (2.4, 2.8): no sample yet
+    s.update(3.0, {"p": (11.0, 9.0)})  # grid point 2.8 interpolated between 2.6 and 3.0
+    times, pos = s.history("p")
+    np.testing.assert_allclose(times, [2.8])
+    np.testing.assert_allclose(pos, [[10.0, 9.0]])
+
+
+def test_off_grid_camera_resampled_by_time():
+    s = make(origin=0.0, min_history=1)
+    s.update(0.1, {1: (1.0, 0.0)})
+    s.update(0.3, {1: (3.0, 0.0)})
+    s.update(0.5, {1: (5.0, 0.0)})  # grid point 0.4 lies between 0.3 and 0.5 -> x = 4
+    times, pos = s.history(1)
+    np.testing.assert_allclose(times, [0.4])
+    np.testing.assert_allclose(pos, [[4.0, 0.0]])
+
+
+def test_timeout_eviction_and_boundary():
+    s = make(max_gap=1.0, timeout=1.0, origin=0.0)
+    s.update(0.0, {"gone": (0, 0), "stay": (0, 0)})
+    s.update(1.0, {"stay": (1, 1)})  # "gone" unseen for exactly timeout: kept
+    assert "gone" in s
+    s.update(1.2, {"stay": (1, 1)})  # now 1.2 s: dropped
+    assert "gone" not in s and "stay" in s and len(s) == 1
+
+
+def test_missing_track_absent_then_rejoins_with_interpolated_history():
+    s = make(max_gap=1.0)
+    for k in range(T_IN):
+        r = s.update(k / FPS, {"a": (k, 0.0), "b": (k, 1.0)})
+    assert set(r.ids) == {"a", "b"}
+    r = s.update(T_IN / FPS, {"a": (T_IN, 0.0)})
+    assert set(r.ids) == {"a"}
+    r = s.update((T_IN + 1) / FPS, {"a": (T_IN + 1, 0.0), "b": (T_IN + 1, 1.0)})
+    assert set(r.ids) == {"a", "b"}
+    np.testing.assert_allclose(s.history("b")[1][:, 0], np.arange(2, T_IN + 2))
+
+
+# ------------------------------------------------------------------ bounds and memory
+def test_max_tracks_drops_least_recently_seen_not_in_update():
+    s = make(max_tracks=4, timeout=100.0, max_gap=100.0)
+    s.update(0.0, {1: (0, 0), 2: (0, 0)})
+    s.update(0.4, {3: (0, 0), 4: (0, 0)})
+    s.update(0.8, {2: (0, 0), 5: (0, 0), 6: (0, 0)})  # needs 2 rooms: 1 then 3 (oldest) go
+    assert sorted(s.track_ids) == [2, 4, 5, 6]
+    assert s.capacity <= 4
+    before = s.snapshot()
+    with pytest.raises(InputError, match="max_tracks=4"):
+        s.update_arrays(1.2, list(range(10, 15)), np.zeros((5, 2)))
+    assert s.snapshot() == before
+
+
+def test_memory_bounded_under_churn():
+    s = make(timeout=1.0, max_gap=1.0, max_tracks=1000)
+    rng = np.random.default_rng(0)
+    next_id, live = 0, []
+    caps = []
+    for k in range(1500):
+        if rng.random() < 0.3 or len(live) < 20:
+            live.append(next_id)
+            next_id += 1
+        if len(live) > 20:
+            live.pop(int(rng.integers(len(live))))
+        s.update_arrays(k / FPS, live, rng.normal(size=(len(live), 2)))
+        caps.append(s.capacity)
+    assert next_id > 400
+    assert len(s) <= 20 + 3 * 3  # live tracks + those inside the timeout
+    assert max(caps) <= 64 and caps[-1] == caps[300]
+
+
+def test_tens_of_thousands_of_ids():
+    n = 30000
+    fn = Counting()
+    s = make(fn, max_tracks=40000, min_history=1)
+    ids = ["id%d" % i for i in range(n)]
+    xy = np.random.default_rng(1).normal(size=(n, 2))
+    r1 = s.update_arrays(0.0, ids, xy)
+    r2 = s.update_arrays(0.4, np.arange(n), xy)  # a second, disjoint id set (ints)
+    assert len(s) == 40000 and "id0" not in s and 0 in s  # 20000 oldest (not in update) dropped
+    assert len(r1) == n and len(r2) == n and fn.calls == 2
+    assert s.capacity <= 40000
+
+
+def test_ids_of_any_hashable_type():
+    s = make(min_history=1)
+    ids = [None, ("a", 1), frozenset({2}), "s", b"b", 3, 2.5, True]
+    r = s.update_arrays(0.0, ids, np.zeros((len(ids), 2)))
+    assert set(r.ids) == set(ids)
+    r = s.update_arrays(0.4, np.array([3, 4]), np.ones((2, 2)))  # numpy ints match Python ints
+    assert 3 in r and 4 in r and all(type(i) is int for i in r.ids)
+    assert len(s) == len(ids) + 1
+
+
+# ------------------------------------------------------------------ new-track policy
+def test_early_prediction_padding():
+    fn = Counting()
+    s = make(fn, min_history=3, pad="velocity")
+    r = s.update(0.0, {"a": (0.0, 0.0)})
+    r = s.update(0.4, {"a": (1.0, 0.5)})
+    assert len(r) == 0 and fn.calls == 0
+    r = s.update(0.8, {"a": (2.0, 1.0)})
+    assert r.observed.tolist() == [3]
+    truth = np.stack([np.arange(-5, 3), 0.5 * np.arange(-5, 3)], axis=1)  # back-extrapolated line
+    np.testing.assert_array_equal(r["a"], cv_truth(truth))
+    rep = make(min_history=2, pad="repeat")
+    rep.update(0.0, {"a": (0.0, 0.0)})
+    r = rep.update(0.4, {"a": (1.0, 0.5)})
+    np.testing.assert_array_equal(r["a"], cv_truth([[0, 0]] * 7 + [[1.0, 0.5]]))
+
+
+# ------------------------------------------------------------------ one call per frame, caching
+def test_one_predict_call_per_model_frame_at_30fps():
+    fn = Counting()
+    s = make(fn)
+    results = []
+    for f in range(30 * 8):
+        results.append(s.update(f / 30, {i: (f / 30 * i, 1.0) for i in range(3)}))
+    grid_points_with_window = int(8 * FPS) - T_IN + 1
+    assert fn.calls == grid_points_with_window and set(fn.sizes) == {3}
+    assert results[-1] is results[-2]  # same grid cell: cached, identical object
+    # a track joining inside the cell changes the graph: predicted again, all together
+    for k in range(T_IN):
+        s.update(8.0 + k / FPS + 1e-3, {i: (i, 1.0) for i in range(3)})
+    calls = fn.calls
+    s.update(8.0 + T_IN / FPS + 0.01, {0: (0, 1.0), 1: (1, 1.0)})
+    s.update(8.0 + T_IN / FPS + 0.05, {2: (2, 1.0)})
+    assert fn.calls == calls + 2 and fn.sizes[-1] == 3
+
+
+def test_result_is_read_only_mapping():
+    s = make(min_history=1)
+    r = s.update(0.0, {"a": (1.0, 2.0)})
+    assert isinstance(r, StreamResult) and len(r) == 1 and list(r) == ["a"]
+    assert r.get("zzz") is None and [] not in r
+    with pytest.raises(ValueError):
+        r.positions[0, 0, 0] = 5.0
+    with pytest.raises(AttributeError):
+        r.ids = ()
+    assert r.positions.dtype == np.float32 and r.times.shape == (T_OUT,)
+
+
+# ------------------------------------------------------------------ predict_fn misbehaving
+def test_bad_predict_fn_output_raises_model_error_and_recovers():
+    mode = {"m": "shape"}
+
+    def flaky(w):
+        if mode["m"] == "shape":
+            return np.zeros((len(w), T_OUT))
+        if mode["m"] == "nan":
+            out = stand_in(w)
+            out[0, 0, 0] = np.nan
+            return out
+        if mode["m"] == "raise":
+            raise RuntimeError("model down")
+        return stand_in(w)
+
+    s = make(flaky, min_history=1)
+    with pytest.raises(ModelError, match="shape"):
+        s.update(0.0, {"a": (0, 0)})
+    assert "a" in s  # the valid detection was kept
+    mode["m"] = "nan"
+    with pytest.raises(ModelError, match="non-finite"):
+        s.update(0.4, {"a": (1, 0)})
+    mode["m"] = "raise"
+    with pytest.raises(RuntimeError):
+        s.update(0.8, {"a": (2, 0)})
+    mode["m"] = "ok"
+    r = s.update(0.9, {"a": (2.2, 0)})  # same cell as 0.8: recomputed, not a stale cache
+    assert "a" in r and np.isfinite(r.positions).all()
+
+
+def test_constructor_validation():
+    for kw in [dict(t_in=0), dict(fps=0.0), dict(fps=float("nan")), dict(max_gap=-1.0),
+               dict(timeout=0.0), dict(min_history=0), dict(min_history=T_IN + 1), dict(pad="zero"),
+               dict(max_tracks=0), dict(origin=float("inf")), dict(t_out=True)]:
+        args = dict(t_in=T_IN, t_out=T_OUT, fps=FPS)
+        args.update(kw)
+        with pytest.raises(InputError):
+            TrackStream(stand_in, args.pop("t_in"), args.pop("t_out"), args.pop("fps"), **args)
+    with pytest.raises(InputError, match="callable"):
+        TrackStream(None, T_IN, T_OUT, FPS)
+
+
+# ------------------------------------------------------------------ threads
+def test_concurrent_updates_are_serialized():
+    active = {"n": 0, "max": 0}
+    guard = threading.Lock()
+
+    def slow(w):
+        with guard:
+            active["n"] += 1
+            active["max"] = max(active["max"], active["n"])
+        out = stand_in(w)
+        with guard:
+            active["n"] -= 1
+        return out
+
+    s = make(slow, min_history=1)
+    clock = iter(range(10 ** 6))
+    clock_lock = threading.Lock()
+    errors, accepted = [], []
+
+    def worker(wid):
+        rng = np.random.default_rng(wid)
+        for _ in range(150):
+            with clock_lock:
+                t = next(clock) / 10.0
+            try:
+                r = s.update_arrays(t, [wid, 100 + wid], rng.normal(size=(2, 2)))
+                assert np.isfinite(r.positions).all()
+                accepted.append(t)
+            except InputError as exc:  # a later timestamp won the lock first: legit refusal
+                assert "strictly increase" in str(exc)
+            except Exception as exc:  # anything else is a bug
+                errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors and active["max"] == 1 and len(accepted) > 0
+    snap = s.snapshot()
+    assert snap["last_t"] == max(accepted)
+    assert len(snap["tracks"]) == len(s) <= 8
+
+
+# ------------------------------------------------------------------ short soak
+def test_short_soak_with_churn():
+    fn = Counting()
+    s = make(fn, max_tracks=64)
+    rng = np.random.default_rng(7)
+    live = {i: rng.normal(size=2) * 5 for i in range(20)}
+    vel = {i: rng.normal(size=2) for i in live}
+    next_id = 20
+    t = 0.0
+    for step in range(3000):
+        t += 1 / 10.0 + rng.uniform(-0.02, 0.02)  # jittery 10 FPS camera
+        for tid in list(live):
+            if rng.random() < 0.01:
+                del live[tid], vel[tid]
+                live[next_id], vel[next_id] = rng.normal(size=2) * 5, rng.normal(size=2)
+                next_id += 1
+        for tid in live:
+            live[tid] = live[tid] + vel[tid] * 0.1
+        shown = {tid: tuple(p) for tid, p in live.items() if rng.random() > 0.05}
+        if step % 97 == 0:
+            with pytest.raises(InputError):
+                s.update(t, {**shown, "bad": (np.nan, 0)})
+        r = s.update(t, shown)
+        assert np.isfinite(r.positions).all()
+    assert next_id > 400 and len(s) <= 64 and s.capacity <= 64
+    assert fn.calls > 0.9 * 3000 * FPS / 10
