@@ -39,7 +39,11 @@ def main() -> int:
         dom = ["--domain", "us101"] if split == "us101" else ["--domain", "eth_ucy", "--split", split]
         args = parser.parse_args(["train", *dom, *extra, "--no-progress", "--run-dir", str(base / split),
                                   "--out", str(base / split / f"{split}.onnx")])
-        rc = args.func(args)
+        try:
+            rc = args.func(args)
+        except Exception as e:  # e.g. an export failure: keep the checkpoints, go on
+            print(f"{a.name}/{split}: failed: {e!r}", file=sys.stderr)
+            continue
         if rc:
             return rc
         r = json.loads((base / split / "result.json").read_text())

@@ -53,6 +53,18 @@ class _Graph:
         y = self.op("MatMul", x, self.const(weight, name + "_w"), name=name)
         return y if bias is None else self.op("Add", y, self.const(bias, name + "_b"))
 
+    def gemm(self, x, weight, bias=None, c=None, act=None, name="gemm", **act_attrs):
+        """x (2-D) @ weight + (bias or c), then an optional activation (onnxruntime fuses it into the Gemm)."""
+        if bias is not None and c is not None:
+            raise ValueError("a Gemm adds one C: fold the bias into c")
+        inputs = [x, self.const(weight, name + "_w")]
+        if bias is not None:
+            inputs.append(self.const(bias, name + "_b"))
+        elif c is not None:
+            inputs.append(c)
+        y = self.op("Gemm", *inputs, name=name)
+        return y if act is None else self.op(act, y, **act_attrs)
+
     def rows(self, x, start, stop):
         """x[:, start:stop] along axis 1."""
         return self.op("Slice", x, self.const([start]), self.const([stop]), self.const([1]))
@@ -65,59 +77,62 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().double().numpy()
 
 
-def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int) -> str:
-    """CBAM on a channels-last map x (n * rows, channels); returns the same layout.
+def _leaky_pm(slope: float) -> float:
+    """leaky(a) - leaky(-a) = (1 + slope) a: a linear value survives a leaky ReLU as two columns."""
+    return 1.0 + slope
 
-    Products stay 2-D: onnxruntime runs a 3-D MatMul with a small batch dimension as many tiny ones.
+
+def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int) -> str:
+    """CBAM on a channels-last map x (n * rows, channels); returns (n * keep_rows, channels).
+
+    No reduction over a middle axis and no Concat: the channel gate's mean over rows is a product of
+    the flattened map with W1 / rows stacked `rows` times, the spatial gate's mean over channels a
+    product with the (BatchNorm-folded) band matrix spread over the channels; only the two maxima
+    are reductions. Rows beyond `keep_rows` (never read by the next convolution) are dropped.
     """
     mlp = cbam.ChannelGate.mlp
     w1, b1, w2, b2 = _np(mlp[1].weight), _np(mlp[1].bias), _np(mlp[3].weight), _np(mlp[3].bias)
-    # Channel gate: the shared MLP's second layer is linear, so MLP(avg) + MLP(max) =
-    # W2 (relu(W1 avg + b1) + relu(W1 max + b1)) + 2 b2.
-    if rows == 1:  # avg = max = x
-        hidden = g.op("Relu", g.matmul(x, w1.T, b1, "cg_w1"))
-        gate = g.op("Sigmoid", g.matmul(hidden, 2 * w2.T, 2 * b2, "cg_w2"))
-        x = g.op("Mul", x, gate)
-    else:
-        x3 = g.reshape(x, [-1, rows, channels])
-        axis1 = g.const([1])
-        # The mean is a sum with 1/rows folded into its copy of W1.
-        pooled = g.op("Concat", g.op("ReduceSum", x3, axis1, keepdims=0), g.op("ReduceMax", x3, axis1, keepdims=0),
-                      axis=1)  # (n, 2C): [sum, max]
-        both = np.zeros((2 * channels, 2 * w1.shape[0]))
-        both[:channels, : w1.shape[0]] = w1.T / rows
-        both[channels:, w1.shape[0]:] = w1.T
-        hidden = g.op("Relu", g.matmul(pooled, both, np.concatenate([b1, b1]), "cg_w1"))
-        gate = g.op("Sigmoid", g.matmul(hidden, np.concatenate([w2.T, w2.T]), 2 * b2, "cg_w2"))  # (n, C)
-        x = g.reshape(g.op("Mul", x3, g.op("Unsqueeze", gate, axis1)), [-1, channels])
-    # Spatial gate: a 7x7 conv over [max, mean] of one-column maps only sees its middle column,
-    # so it is a banded (rows x rows) product per subject, with BatchNorm folded in.
     conv, bn = cbam.SpatialGate.spatial.conv, cbam.SpatialGate.spatial.bn
-    kernel = _np(conv.weight)[0, :, :, 3]  # (2, 7): [max, mean] x kernel rows
+    kernel = _np(conv.weight)[0, :, :, 3]  # (2, 7): [max, mean] x kernel rows; one-column maps see column 3
     scale = _np(bn.weight)[0] / np.sqrt(_np(bn.running_var)[0] + bn.eps)
     shift = _np(bn.bias)[0] - _np(bn.running_mean)[0] * scale
     half = kernel.shape[1] // 2
-    band = np.zeros((rows, 2, rows))  # (input row, [max, sum], output row)
+    band = np.zeros((2, rows, rows))  # ([max, mean], input row, output row)
     for out_row in range(rows):
         for in_row in range(max(0, out_row - half), min(rows, out_row + half + 1)):
-            band[in_row, 0, out_row] = kernel[0, in_row - out_row + half] * scale
-            band[in_row, 1, out_row] = kernel[1, in_row - out_row + half] * scale / channels
-    last_axis = g.const([1])
-    pooled = g.op("Concat", g.op("ReduceMax", x, last_axis, keepdims=1), g.op("ReduceSum", x, last_axis, keepdims=1),
-                  axis=1)  # (n * rows, 2)
-    spatial = g.op("Sigmoid", g.matmul(g.reshape(pooled, [-1, 2 * rows]), band.reshape(2 * rows, rows),
-                                       np.full(rows, shift), "sg"))  # (n, rows)
-    return g.op("Mul", x, g.reshape(spatial, [-1, 1]))
+            band[:, in_row, out_row] = kernel[:, in_row - out_row + half] * scale
+    # Channel gate: MLP(avg) + MLP(max) = W2 (relu(W1 avg + b1) + relu(W1 max + b1)) + 2 b2.
+    if rows == 1:  # avg = max = x
+        hidden = g.gemm(x, w1.T, b1, act="Relu")
+        gated = g.op("Mul", x, g.gemm(hidden, 2 * w2.T, 2 * b2, act="Sigmoid"))  # (n, C)
+        peak = g.op("ReduceMax", gated, g.const([1]), keepdims=1)  # (n, 1)
+        flat = gated
+    else:
+        x3 = g.reshape(x, [-1, rows, channels])
+        flat = g.reshape(x, [-1, rows * channels])
+        h_avg = g.gemm(flat, np.tile(w1.T / rows, (rows, 1)), b1, act="Relu")
+        h_max = g.gemm(g.op("ReduceMax", x3, g.const([1]), keepdims=0), w1.T, b1, act="Relu")
+        gate = g.gemm(h_max, w2.T, c=g.gemm(h_avg, w2.T, 2 * b2), act="Sigmoid")  # (n, C)
+        gated = g.op("Mul", x3, g.op("Unsqueeze", gate, g.const([1])))  # (n, rows, C)
+        peak = g.op("ReduceMax", gated, g.const([2]), keepdims=0)  # (n, rows)
+        flat = g.reshape(gated, [-1, rows * channels])
+    # Spatial gate: a 7x7 conv over [max, mean] of one-column maps is a banded rows x rows product.
+    spread = np.repeat(band[1] / channels, channels, axis=0)  # (rows * C, rows): mean over channels, then band
+    mean_part = g.gemm(flat, spread[:, :keep_rows], np.full(keep_rows, shift))
+    spatial = g.gemm(peak, band[0][:, :keep_rows], c=mean_part, act="Sigmoid")  # (n, keep_rows)
+    if rows == 1:
+        return g.op("Mul", gated, spatial)
+    if keep_rows < rows:
+        gated = g.rows(gated, 0, keep_rows)
+    out = g.op("Mul", gated, g.op("Unsqueeze", spatial, g.const([2])))  # (n, keep_rows, C)
+    return g.reshape(out, [-1, channels])
 
 
-def _conv_pairs(g: _Graph, x: str, conv: torch.nn.Conv2d, rows_in: int, rows_out: int, leaky: float) -> str:
-    """A (2, 1) stride-2 conv on a channels-last map (n * rows_in, c_in): one product over pairs of rows."""
+def _conv_pairs(g: _Graph, x: str, conv: torch.nn.Conv2d, leaky: float) -> str:
+    """A (2, 1) stride-2 conv on a channels-last map (n * 2 rows_out, c_in): one product over row pairs."""
     c_in = conv.weight.shape[1]
-    if 2 * rows_out != rows_in:  # an odd last row is never read
-        x = g.reshape(g.rows(g.reshape(x, [-1, rows_in, c_in]), 0, 2 * rows_out), [-1, c_in])
-    pairs = g.reshape(x, [-1, 2 * c_in])  # row r holds input rows 2r, 2r+1
     weight = _np(conv.weight)[:, :, :, 0].transpose(2, 1, 0).reshape(2 * c_in, -1)  # (kh, c_in) x c_out
-    return g.op("LeakyRelu", g.matmul(pairs, weight, _np(conv.bias), "conv"), alpha=leaky)
+    return g.gemm(g.reshape(x, [-1, 2 * c_in]), weight, _np(conv.bias), act="LeakyRelu", alpha=leaky)
 
 
 def build_graph(model: Pishgu) -> onnx.ModelProto:
@@ -126,94 +141,132 @@ def build_graph(model: Pishgu) -> onnx.ModelProto:
     c = model.config
     t, leaky = c.t_in, c.negative_slope
     h1, h2, h3 = conv_rows(t)
+    n_out = 2 * c.t_out
     g = _Graph()
-    pos = INPUT_NAME
+    x_flat = g.reshape(INPUT_NAME, [-1, 2 * t])  # (n, 2T): x0, y0, x1, y1, ...
 
-    # Coordinates the network sees.
-    last = g.rows(pos, t - 1, t)  # (n, 1, 2)
-    axes = None
-    if c.frame == "absolute":
-        x = pos
-    else:
-        x = g.op("Sub", pos, last)
-        if c.frame == "heading":
-            v = g.op("Sub", last, g.rows(pos, t - 2, t - 1))  # (n, 1, 2) last step
-            speed = g.op("Sqrt", g.op("ReduceSumSquare", v, g.const([2]), keepdims=1))
-            tiny = g.const(np.array(1e-6))
-            u = g.op("Where", g.op("Greater", speed, tiny), g.op("Div", v, g.op("Max", speed, tiny)),
-                     g.const(np.array([[[1.0, 0.0]]])))
-            left = g.matmul(u, np.array([[0.0, 1.0], [-1.0, 0.0]]), name="left")  # (-uy, ux)
-            axes = g.op("Concat", u, left, axis=1)  # (n, 2, 2): rows u, left
-            x = g.op("MatMul", x, g.op("Transpose", axes, perm=[0, 2, 1]))
-    x_flat = g.reshape(x, [-1, 2 * t])
-
-    # Step displacements (zero first step) as a fixed (2T, 2T) difference matrix.
-    diff = np.zeros((2 * t, 2 * t))
+    # Fixed linear maps on a flattened track (2T values).
+    eye = np.eye(2 * t)
+    last_sel = np.zeros((2 * t, 2 * t))  # x_flat @ last_sel: the last position at every step
+    for step in range(t):
+        last_sel[2 * (t - 1):, 2 * step: 2 * step + 2] = np.eye(2)
+    swap = np.zeros((2 * t, 2 * t))  # (x, y) -> (y, -x) per step
+    for step in range(t):
+        swap[2 * step + 1, 2 * step] = 1.0
+        swap[2 * step, 2 * step + 1] = -1.0
+    diff = np.zeros((2 * t, 2 * t))  # step displacements, zero first step
     for step in range(1, t):
         for k in range(2):
             diff[2 * step + k, 2 * step + k] = 1.0
             diff[2 * (step - 1) + k, 2 * step + k] = -1.0
+    to_end = np.zeros((2 * t, n_out))  # x_flat @ to_end: the last observed position at every future step
+    for k in range(c.t_out):
+        to_end[2 * (t - 1):, 2 * k: 2 * k + 2] = np.eye(2)
 
-    # fc on [x, steps(x)] folds into one product on x.
+    # The coordinates the network sees are `src @ pre`: every consumer is linear, so `pre` is folded
+    # into its weights and only the heading frame computes anything.
+    axes = None
+    if c.frame == "absolute":
+        src, pre = x_flat, eye
+    elif c.frame == "last":
+        src, pre = x_flat, eye - last_sel
+    else:
+        # u = last step / |last step| (+x where still); local = (rel . u, rel . left) with left = (-uy, ux):
+        # local_x = rel_x ux + rel_y uy, local_y = rel_y ux - rel_x uy, i.e. rel * ux + (rel @ swap) * uy.
+        dv = np.zeros((2 * t, 2))
+        dv[2 * (t - 1):, :], dv[2 * (t - 2): 2 * (t - 1), :] = np.eye(2), -np.eye(2)
+        v = g.op("MatMul", x_flat, g.const(dv, "last_step"))  # (n, 2)
+        speed = g.op("Sqrt", g.op("ReduceSumSquare", v, g.const([1]), keepdims=1))
+        tiny = g.const(np.array(1e-6))
+        axes = g.op("Where", g.op("Greater", speed, tiny), g.op("Div", v, g.op("Max", speed, tiny)),
+                    g.const(np.array([[1.0, 0.0]])))  # (n, 2): ux, uy
+        spread_in = np.zeros((2, 4 * t))
+        spread_in[0, : 2 * t], spread_in[1, 2 * t:] = 1.0, 1.0
+        rel = eye - last_sel
+        both = g.op("MatMul", x_flat, g.const(np.concatenate([rel, rel @ swap], 1), "rel"))  # (n, 4T)
+        src = g.op("Mul", both, g.op("MatMul", axes, g.const(spread_in, "spread")))
+        pre = np.concatenate([eye, eye])  # local = sum of the two halves
+
+    # fc on [x, steps(x)] folds into one product.
     w_fc = _np(model.fc.weight)
     w_eff = w_fc[:, : 2 * t].T + diff @ w_fc[:, 2 * t:].T
-    f = g.op("LeakyRelu", g.matmul(x_flat, w_eff, _np(model.fc.bias), "fc"), alpha=leaky)
+    f = g.gemm(src, pre @ w_eff, _np(model.fc.bias), act="LeakyRelu", alpha=leaky)
 
-    # GIN: first layers of MLP0 and MLP1 in one product; the neighbour sum of MLP1's half is
-    # (sum over the frame - self), linear so taken after the product: G*sign + S*mask.
+    # GIN: MLP0's and MLP1's first layers in one product; MLP1 sees (frame sum - self), linear, so
+    # z = f @ [W0, -W1] + (sum over the frame of f) @ [0, W1] + b.
     gin = model.conv1
-    w0, w1 = _np(gin.nn.l1.weight) * (1 + _np(gin.eps)[0]), _np(gin.nn2.l1.weight)
-    d_hidden = w0.shape[0]
-    both = g.op("MatMul", f, g.const(np.concatenate([w0.T, w1.T], 1), "gin_w1"))
-    total = g.op("ReduceSum", both, g.const([0]), keepdims=1)
-    sign = np.concatenate([np.ones(d_hidden), -np.ones(d_hidden)])
-    mask = np.concatenate([np.zeros(d_hidden), np.ones(d_hidden)])
-    bias = np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)])
-    shared = g.op("Add", g.op("Mul", total, g.const(mask, "gin_mask")), g.const(bias, "gin_b1"))
-    z = g.op("LeakyRelu", g.op("Add", g.op("Mul", both, g.const(sign, "gin_sign")), shared), alpha=leaky)
-    d_out = gin.nn.l2.weight.shape[0]
+    w0, w1 = _np(gin.nn.l1.weight).T * (1 + _np(gin.eps)[0]), _np(gin.nn2.l1.weight).T
+    total = g.op("ReduceSum", f, g.const([0]), keepdims=1)  # (1, 8T)
+    shared = g.gemm(total, np.concatenate([np.zeros_like(w0), w1], 1),
+                    np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)]))
+    z = g.gemm(f, np.concatenate([w0, -w1], 1), c=shared, act="LeakyRelu", alpha=leaky)
+    d_hidden, d_out = w0.shape[1], gin.nn.l2.weight.shape[0]  # d_out = 2T
     block = np.zeros((2 * d_hidden, 2 * d_out))
     block[:d_hidden, :d_out] = _np(gin.nn.l2.weight).T
     block[d_hidden:, d_out:] = _np(gin.nn2.l2.weight).T
-    z = g.op("LeakyRelu", g.matmul(z, block, np.concatenate([_np(gin.nn.l2.bias), _np(gin.nn2.l2.bias)]), "gin_l2"),
-             alpha=leaky)
-    gin_out = g.op("LeakyRelu", g.op("ReduceSum", g.reshape(z, [-1, 2, d_out]), g.const([1]), keepdims=0),
-                   alpha=leaky)  # (n, 2T)
+    z = g.gemm(z, block, np.concatenate([_np(gin.nn.l2.bias), _np(gin.nn2.l2.bias)]), act="LeakyRelu",
+               alpha=leaky)  # (n, 4T): MLP0 | MLP1
 
-    # First conv (2x2, stride 2) on the map [steps, GIN] (2, T, 2): row r of the output sees rows
-    # 2r, 2r+1 of both channels, 8 numbers ordered (channel, row, column) like the kernel.
-    steps_rows = g.matmul(x_flat, diff[:, : 4 * h1], name="steps")  # (n, 4 h1): steps of rows < 2 h1
-    gin_rows = gin_out if 2 * h1 == t else g.op("Slice", gin_out, g.const([0]), g.const([4 * h1]), g.const([1]))
-    patches = g.op("Concat", g.reshape(steps_rows, [-1, 4]), g.reshape(gin_rows, [-1, 4]), axis=1)  # (n h1, 8)
-    w_a = _np(model.conv2Da.weight).reshape(64, 8).T
-    m = g.op("LeakyRelu", g.matmul(patches, w_a, _np(model.conv2Da.bias), "conv_a"), alpha=leaky)
-    m = _cbam(g, m, model.cbam1, h1, 64)
-    m = _cbam(g, _conv_pairs(g, m, model.conv2Db, h1, h2, leaky), model.cbam2, h2, 128)
-    m = _cbam(g, _conv_pairs(g, m, model.conv2Dc, h2, h3, leaky), model.cbam3, h3, 256)
+    # First conv (2x2, stride 2) on the map [steps, GIN] (2, T, 2): output row r sees flat entries
+    # 4r..4r+3 of both channels. One product builds every row's patch, 12 numbers: the steps twice
+    # (as s and -s, so that the shared leaky ReLU, there for the GIN sum, leaves them recoverable) and
+    # the GIN sum MLP0 + MLP1.
+    pm = _leaky_pm(leaky)
+    patch_src = np.zeros((pre.shape[0], 12 * h1))
+    patch_gin = np.zeros((2 * d_out, 12 * h1))
+    steps_map = pre @ diff
+    for r in range(h1):
+        for j in range(4):
+            patch_src[:, 12 * r + j] = steps_map[:, 4 * r + j]
+            patch_src[:, 12 * r + 4 + j] = -steps_map[:, 4 * r + j]
+            patch_gin[4 * r + j, 12 * r + 8 + j] = patch_gin[d_out + 4 * r + j, 12 * r + 8 + j] = 1.0
+    patches = g.gemm(z, patch_gin, c=g.op("MatMul", src, g.const(patch_src, "patch_src")), act="LeakyRelu",
+                     alpha=leaky)  # (n, 12 h1)
+    w_a = _np(model.conv2Da.weight).reshape(64, 8).T  # (channel, kh, kw) x 64
+    w_a = np.concatenate([w_a[:4] / pm, -w_a[:4] / pm, w_a[4:]])
+    m = g.gemm(g.reshape(patches, [-1, 12]), w_a, _np(model.conv2Da.bias), act="LeakyRelu", alpha=leaky)
+    m = _cbam(g, m, model.cbam1, h1, 64, 2 * h2)
+    m = _cbam(g, _conv_pairs(g, m, model.conv2Db, leaky), model.cbam2, h2, 128, 2 * h3)
+    m = _cbam(g, _conv_pairs(g, m, model.conv2Dc, leaky), model.cbam3, h3, 256, 1)
 
-    # 1x1 conv to 2*T_out steps, then the cumulative sum as an upper-triangular product (folded into
-    # the conv when there is no activation between them).
+    # 1x1 conv to 2 T_out steps, then the cumulative sum as an upper-triangular product (folded into
+    # the conv when there is no activation between them), the constant-velocity residual
+    # ((k + 1) * last step, linear in the input) and the last position (both folded into one product).
     w_d, b_d = _np(model.conv2Dd.weight)[:, :, 0, 0].T, _np(model.conv2Dd.bias)
-    n_out = 2 * c.t_out
     cumsum = np.zeros((n_out, n_out))
     for i in range(n_out):
         cumsum[i, i % 2::2][i // 2:] = 1.0
-    m = g.reshape(m, [-1, 256])
-    if c.output_activation:
-        steps = g.op("LeakyRelu", g.matmul(m, w_d, b_d, "conv_d"), alpha=leaky)
-        offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
-    else:
-        offsets = g.matmul(m, w_d @ cumsum, b_d @ cumsum, "conv_d")
-    if c.cv_residual:  # + (k + 1) * last step
-        ramp = np.zeros((2 * t, n_out))
+    ramp = np.zeros((2 * t, n_out))
+    if c.cv_residual:
         for k in range(c.t_out):
             ramp[2 * (t - 1): 2 * t, 2 * k: 2 * k + 2] += (k + 1) * np.eye(2)
             ramp[2 * (t - 2): 2 * (t - 1), 2 * k: 2 * k + 2] -= (k + 1) * np.eye(2)
-        offsets = g.op("Add", offsets, g.op("MatMul", x_flat, g.const(ramp, "cv")))
-    offsets = g.reshape(offsets, [-1, c.t_out, 2])
-    if axes is not None:
-        offsets = g.op("MatMul", offsets, axes)  # back to world axes
-    g.nodes.append(helper.make_node("Add", [offsets, last], [OUTPUT_NAME], name="future"))
+    if c.output_activation:
+        steps = g.gemm(m, w_d, b_d, act="LeakyRelu", alpha=leaky)
+        w_off, b_off = cumsum, None
+    else:
+        steps, w_off, b_off = m, w_d @ cumsum, b_d @ cumsum
+    if axes is None:  # offsets are in world axes: future = offsets + last position
+        extra = g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end"))  # src is x_flat here
+        future = g.gemm(steps, w_off, b_off, c=extra)
+    else:
+        # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy, o = local offsets.
+        swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
+        for k in range(c.t_out):
+            swap_out[2 * k + 1, 2 * k] = -1.0
+            swap_out[2 * k, 2 * k + 1] = 1.0
+        if c.cv_residual:
+            bias = np.zeros(n_out) if b_off is None else b_off
+            offsets = g.gemm(steps, w_off, c=g.gemm(src, pre @ ramp, bias, name="cv"))
+        else:
+            offsets = g.gemm(steps, w_off, b_off)
+        spread_out = np.zeros((2, 2 * n_out))
+        spread_out[0, :n_out], spread_out[1, n_out:] = 1.0, 1.0
+        rotated = g.op("Mul", g.op("MatMul", offsets, g.const(np.concatenate([np.eye(n_out), swap_out], 1), "rot")),
+                       g.op("MatMul", axes, g.const(spread_out, "spread")))  # (n, 2 n_out)
+        future = g.gemm(rotated, np.concatenate([np.eye(n_out), np.eye(n_out)]),
+                        c=g.op("MatMul", x_flat, g.const(to_end, "to_end")))
+    g.nodes.append(helper.make_node("Reshape", [future, g.const([-1, c.t_out, 2])], [OUTPUT_NAME], name="future"))
 
     graph = helper.make_graph(
         g.nodes, f"pishgu_{c.frame}_{c.t_in}_{c.t_out}",

@@ -291,8 +291,13 @@ def _save(path: Path, state: dict) -> None:
 
 
 def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir: Path,
-        resume: bool = False, progress: bool = True, log=print) -> FitResult:
-    """Train, validating every epoch; keeps ``run_dir/last.pt`` and ``run_dir/best.pt``."""
+        resume: bool = False, progress: bool = True, log=print,
+        stop_after: Optional[int] = None) -> FitResult:
+    """Train, validating every epoch; keeps ``run_dir/last.pt`` and ``run_dir/best.pt``.
+
+    ``stop_after`` ends this call after that many epochs in total (the schedule still spans
+    ``o.epochs``), as an interruption would; ``resume=True`` continues from ``last.pt``.
+    """
     o.check()
     torch.set_num_threads(max(1, int(o.threads)))
     run_dir = Path(run_dir)
@@ -337,7 +342,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
                    dynamic_ncols=True, file=sys.stderr)
     check_fast_forward(model, batcher.batch_of(torch.arange(min(8, batcher.n_scenes))))
     model.train()
-    for epoch in range(start_epoch, o.epochs):
+    for epoch in range(start_epoch, o.epochs if stop_after is None else min(o.epochs, stop_after)):
         t0 = time.perf_counter()
         total, count = 0.0, 0
         for b in batcher:

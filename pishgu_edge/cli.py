@@ -9,16 +9,16 @@ from .errors import PishguError
 
 
 def _info(args: argparse.Namespace) -> int:
+    from .domains import DOMAINS
     from .predictor import list_models
     from .registry import MODELS_DIR, default_model
-    from .domains import DOMAINS
 
     specs = list_models()
     if args.json:
         print(json.dumps({name: dict(vars(spec)) for name, spec in specs.items()}, indent=2, default=str))
         return 0
     print(f"pishgu-edge {__version__}: {len(specs)} bundled models in {MODELS_DIR}")
-    for name, spec in specs.items():
+    for spec in specs.values():
         test = spec.metrics.get("test", {}) if isinstance(spec.metrics, dict) else {}
         score = f"  test ADE/FDE {test['ade']:.3f}/{test['fde']:.3f} {spec.units}" if "ade" in test else ""
         print(f"  {spec.summary()}{score}")

@@ -15,12 +15,13 @@ from typing import Any, Callable, Dict, Optional, Sequence, Union
 
 import numpy as np
 
-from .datasets import Windows, default_domain, detect_kind, load_windows, US101_SPLITS
+from .datasets import US101_SPLITS, Windows, default_domain, detect_kind, load_windows
 from .domains import DOMAINS, Domain, get_domain
 from .errors import InputError, ModelError, PishguError
 from .metrics import ade, constant_velocity, fde, rmse_at
 
-__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "plot_scenes", "add_cli", "run"]
+__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "model_domain", "plot_scenes", "add_cli",
+           "run"]
 
 PredictFn = Callable[[np.ndarray], Any]
 
@@ -166,9 +167,10 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _model_domain(spec, override: Optional[str]) -> Domain:
-    """The Domain to score a model with: its metadata's horizons and rate, the named domain's
-    RMSE horizons."""
+def model_domain(spec, override: Optional[str] = None) -> Domain:
+    """The Domain to score a model (its ``ModelSpec``) with: its metadata's horizons, rate and
+    units, its domain's RMSE horizons. ``override`` names a domain that must agree with the
+    model's horizons and rate (PishguError otherwise)."""
     name = spec.domain if isinstance(spec.domain, str) else getattr(spec.domain, "name", str(spec.domain))
     if override is not None:
         dom = get_domain(override)
@@ -222,7 +224,7 @@ def _run(args: argparse.Namespace) -> int:
         from pishgu_edge.predictor import Predictor  # lazy: the runtime's ONNX side
 
         predictor = Predictor(args.model, threads=args.threads)
-        domain = _model_domain(predictor.spec, args.domain)
+        domain = model_domain(predictor.spec, args.domain)
         predict_fn = predictor.predict
         model_name = str(args.model)
     windows = load_windows(args.data, domain, split=args.split)

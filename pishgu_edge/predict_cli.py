@@ -105,7 +105,8 @@ def read_tracks(path: Union[str, Path], fmt: str = "auto", anchor: str = "bottom
         fmt = detect_format(path)
     rows = read_mot(path, anchor=anchor) if fmt == "mot" else read_sgan(path)
     if len(rows) == 0:
-        raise DataError(f"{path}: no rows; expected {'MOTChallenge tracker output' if fmt == 'mot' else 'Social-GAN text'}")
+        what = "MOTChallenge tracker output" if fmt == "mot" else "Social-GAN text"
+        raise DataError(f"{path}: no rows; expected {what}")
     return rows, fmt
 
 
@@ -217,11 +218,17 @@ def _fmt(v: float, decimals: int) -> str:
     return s[1:] if s.startswith("-") and float(s) == 0.0 else s
 
 
+def _fmt_time(v: float) -> str:
+    """Seconds to 6 decimals, trailing zeros dropped (2.8, 0.033333)."""
+    s = _fmt(v, 6).rstrip("0")
+    return s[:-1] if s.endswith(".") else s
+
+
 def _rows_of(em: Emission, scale: float) -> Iterator[List[str]]:
     r = em.result
     order = sorted(range(len(r.ids)), key=lambda i: (str(type(r.ids[i])), r.ids[i]))
-    time = _fmt(r.time, 6)
-    t_pred = [_fmt(t, 6) for t in r.times]
+    time = _fmt_time(r.time)
+    t_pred = [_fmt_time(t) for t in r.times]
     pos = r.positions.astype(np.float64) / scale if scale != 1.0 else r.positions
     for i in order:
         tid, obs = str(r.ids[i]), str(int(r.observed[i]))
@@ -277,9 +284,10 @@ def plot_predictions(rows: TrackRows, time_map: TimeMap, emissions: Sequence[Emi
         o = np.argsort(t_all[m], kind="stable")
         t, xy = t_all[m][o], rows.xy[m][o]
         paths[tid] = (t, xy)
-        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour[tid], lw=1.4, alpha=0.9)
-        ax.plot(xy[-1, 0], xy[-1, 1], "o", color=colour[tid], ms=3)
-    first = True
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour[tid], lw=1.6, alpha=0.9)
+        if len(xy) >= 2 and np.any(xy[-1] != xy[-2]):  # an arrow head shows the direction
+            ax.annotate("", xy=tuple(xy[-1]), xytext=tuple(xy[-2]),
+                        arrowprops=dict(arrowstyle="-|>", color=colour[tid], lw=1.2, mutation_scale=12))
     for em in emissions:
         r = em.result
         pos = r.positions.astype(np.float64) / scale
@@ -289,12 +297,14 @@ def plot_predictions(rows: TrackRows, time_map: TimeMap, emissions: Sequence[Emi
             if path is not None and path[0][0] <= r.time <= path[0][-1]:
                 x0 = [np.interp(r.time, path[0], path[1][:, 0]), np.interp(r.time, path[0], path[1][:, 1])]
                 line = np.vstack([x0, pos[i]])
+                ax.plot(x0[0], x0[1], "o", color=c, ms=3.5, mfc="white", mew=1.0)
             else:
                 line = pos[i]
-            ax.plot(line[:, 0], line[:, 1], "--", color=c, lw=1.0, alpha=0.75,
-                    label="predicted" if first else None)
-            first = False
-    ax.plot([], [], "-", color="0.3", label="track")
+            ax.plot(line[:, 0], line[:, 1], "--", color=c, lw=1.1, alpha=0.8)
+    ax.plot([], [], "-", color="0.3", label="track (input)")
+    if emissions:
+        ax.plot([], [], "--", color="0.3", lw=1.1, label="predicted")
+        ax.plot([], [], "o", color="0.3", ms=3.5, mfc="white", mew=1.0, label="prediction made")
     ax.set_aspect("equal", adjustable="datalim")
     if image_coords:
         ax.invert_yaxis()
@@ -350,39 +360,43 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
                     "Social-GAN 'frame id x y') frame by frame into a model's streaming front end and "
                     "write the predicted paths as CSV: time, frame, track_id, step, t_pred, x, y, observed. "
                     "Timestamps are frame / (frame_step * fps_in) seconds.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        epilog="example: pishgu-edge predict --model zara1-paper --input crowds_zara01.txt --format sgan "
+               "--start 80 --stop 100 --every 5 --out predictions.csv --plot predictions.png")
     p.add_argument("--model", required=True, help="bundled model name (see `pishgu-edge info`), domain, or .onnx path")
     p.add_argument("--input", required=True, help="tracker output file")
     p.add_argument("--out", required=True, help="CSV to write ('-' for stdout)")
     p.add_argument("--format", choices=FORMATS, default="auto",
-                   help="input format; auto picks it from the first line")
+                   help="input format (default auto: picked from the first line)")
     p.add_argument("--fps-in", type=_positive_float, default=None,
                    help="input frames per second (default: mot 30, sgan 2.5)")
     p.add_argument("--frame-step", type=_frame_step, default=None,
                    help="frame-id increment per input frame, or 'auto' (most common difference between "
                         "consecutive frame ids) (default: mot 1, sgan auto = 10 for ETH/UCY)")
     p.add_argument("--anchor", choices=("bottom", "center"), default="bottom",
-                   help="MOT box point tracked: bottom centre (ground contact) or centre")
+                   help="MOT box point tracked: bottom centre (ground contact, default) or centre")
     p.add_argument("--scale", type=_positive_float, default=1.0,
                    help="multiply input coordinates by this to get the model's units (e.g. metres per pixel); "
-                        "predictions are written back in the input's units")
+                        "predictions are written back in the input's units (default 1)")
     p.add_argument("--start", type=float, default=None, metavar="SECONDS",
                    help="ignore rows before this timestamp")
     p.add_argument("--stop", type=float, default=None, metavar="SECONDS",
                    help="ignore rows after this timestamp")
     p.add_argument("--emit", choices=("step", "frame"), default="step",
                    help="write each model step's prediction once (step) or the current prediction at every "
-                        "input frame (frame)")
+                        "input frame (frame) (default step)")
     p.add_argument("--every", type=_positive_int, default=1, metavar="K",
-                   help="write only every K-th model step (--emit step) or input frame (--emit frame)")
+                   help="write only every K-th model step (--emit step) or input frame (--emit frame), counted "
+                        "from the first (default 1)")
     p.add_argument("--min-history", type=_positive_int, default=None, metavar="N",
                    help="samples a track needs before it is predicted, 1..T_in (default T_in: a full window)")
     p.add_argument("--pad", choices=("velocity", "repeat"), default="velocity",
-                   help="how windows shorter than T_in are completed (with --min-history)")
+                   help="how windows shorter than T_in are completed, with --min-history (default velocity: "
+                        "constant-velocity back-extrapolation)")
     p.add_argument("--max-gap", type=_positive_float, default=None, metavar="SECONDS",
                    help="longest gap in a track that is interpolated; longer restarts it (default 3 model steps)")
     p.add_argument("--plot", metavar="OUT.png", help="draw tracks and predictions (needs matplotlib)")
-    p.add_argument("--threads", type=_positive_int, default=1, metavar="N", help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+                   help="onnxruntime intra-op threads (default 1)")
     p.set_defaults(func=run)
     return p
 
@@ -433,6 +447,7 @@ def run(args: argparse.Namespace) -> int:
             raise PishguError(f"{args.out}: cannot write CSV: {e.strerror or e}") from None
         with fh:
             n_rows, n_em = write_csv(emissions, fh, args.scale, keep)
+    t_lo, t_hi = float(time_map.seconds(rows.frame.min())), float(time_map.seconds(rows.frame.max()))
     n_frames = int(np.unique(rows.frame).size)
     n_tracks = int(np.unique(rows.track).size)
     print(f"read {len(rows)} rows, {n_frames} frames, {n_tracks} tracks from {args.input} ({fmt}, "
@@ -446,6 +461,7 @@ def run(args: argparse.Namespace) -> int:
         units = spec.units if args.scale == 1.0 else ("px" if fmt == "mot" else "")
         out = plot_predictions(rows, time_map, keep or [], args.plot, scale=args.scale, units=units,
                                image_coords=(fmt == "mot"),
-                               title=f"{spec.name} on {Path(args.input).name}")
+                               title=f"{spec.name} on {Path(args.input).name}, "
+                                     f"{t_lo:.6g}-{t_hi:.6g} s, {n_tracks} tracks")
         print(f"plot written to {out}", file=log)
     return 0

@@ -20,8 +20,8 @@ def _session_options(threads: int) -> ort.SessionOptions:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Subnormal activations slow a CPU ~50x and change nothing a trajectory can show.
-    options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    # Not "session.set_denormal_as_zero": it flips the calling thread's FTZ/DAZ flags, changing the
+    # embedding application's own float arithmetic. The exporter flushes subnormal weights instead.
     return options
 
 

@@ -341,6 +341,7 @@ class TrackStream:
         self._hist = np.zeros((0, self.t_in, 2))  # ring: sample k at [k % t_in]
         self._next_serial = 0
         self._cache: Optional[Tuple[int, np.ndarray, StreamResult]] = None
+        self._cache_ids: Optional[Tuple[np.ndarray, Tuple[Hashable, ...]]] = None
 
     def _grow(self, need: int) -> None:
         old = self._cap
@@ -535,11 +536,18 @@ class TrackStream:
                              % ("an unreadable value" if out is None else "shape %s dtype %s"
                                 % (out.shape, out.dtype), r, r, self.t_out))
         positions = np.array(out, dtype=np.float32)  # own copy: results may be cached
-        bad = ~np.isfinite(positions).all(axis=(1, 2))
-        if bad.any():
+        if not np.isfinite(positions).all():
+            bad = ~np.isfinite(positions).all(axis=(1, 2))
             raise ModelError("predict_fn returned non-finite positions for %d of %d tracks (e.g. %s)"
                              % (int(bad.sum()), r, _show(self._slot_id[int(ready[np.flatnonzero(bad)[0]])])))
-        ids = tuple(self._slot_id[s] for s in ready.tolist())
+        prev = self._cache_ids
+        if prev is not None and np.array_equal(prev[0], serials):
+            ids = prev[1]  # the same tracks as last frame (the usual case): reuse the tuple
+        else:
+            # tuple(list), not tuple(generator): the latter grows by realloc, which strands one
+            # tuple per update in CPython's per-size free lists (bounded, but it reads as a leak)
+            ids = tuple([self._slot_id[s] for s in ready.tolist()])
+            self._cache_ids = (serials, ids)
         result = StreamResult(time, ids, times, positions, observed)
         self._cache = (K, serials, result)
         return result

@@ -6,7 +6,6 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 from export.model import Pishgu, PishguConfig, count_parameters  # noqa: E402
 from export.onnx_export import export  # noqa: E402
-
 from pishgu_edge import ModelSpec, Predictor  # noqa: E402
 
 SIZES = (1, 2, 3, 17, 158, 248, 1024)

@@ -1,0 +1,206 @@
+"""Training: batching, augmentation, the fast training forward, train -> export -> score, resume, seeds.
+
+Small and quick (a few seconds each): synthetic scenes need nothing outside the repository; the
+ETH/UCY variant uses a few scenes of ../shared and skips cleanly when it is absent.
+"""
+import argparse
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+from export import train  # noqa: E402
+from export.data import Augment, Batch, SceneBatcher, full_batch  # noqa: E402
+from export.model import Pishgu, PishguConfig  # noqa: E402
+from pishgu_edge.card import ModelSpec  # noqa: E402
+from pishgu_edge.datasets import Windows  # noqa: E402
+from pishgu_edge.domains import get_domain  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth_ucy"
+DOM = get_domain("zara1")  # 8 -> 12 at 2.5 Hz, metres
+
+
+def synthetic(n_scenes: int, seed: int, t_in: int = 8, t_out: int = 12) -> Windows:
+    """Scenes of 1-6 walkers on gently curving paths (constant speed and turn rate)."""
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(1, 7, n_scenes)
+    n, t = int(sizes.sum()), t_in + t_out
+    start = rng.normal(0, 5, (n, 2))
+    heading = rng.uniform(0, 2 * np.pi, n)
+    speed = rng.uniform(0.2, 0.6, n)
+    turn = rng.normal(0, 0.12, n)
+    ang = heading[:, None] + turn[:, None] * np.arange(t)[None]
+    steps = speed[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    xy = (start[:, None] + np.cumsum(steps, 1)).astype(np.float32)
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    return Windows(obs=xy[:, :t_in], fut=xy[:, t_in:], scene=np.repeat(np.arange(n_scenes), sizes),
+                   scene_starts=starts, track=np.arange(n, dtype=np.int64),
+                   scene_source=tuple(f"synthetic{seed}" for _ in range(n_scenes)),
+                   scene_frame=np.arange(n_scenes, dtype=np.int64))
+
+
+OPTS = train.TrainOptions(epochs=3, lr=2e-3, batch_scenes=8, seed=3, loss="mse")
+
+
+# ---- batching and augmentation -------------------------------------------------------------
+def test_batcher_keeps_whole_scenes_and_is_seeded():
+    w = synthetic(30, 0)
+    seen = []
+    for b in SceneBatcher(w, 7, generator=torch.Generator().manual_seed(1)):
+        assert b.n_frames <= 7 and b.frame_index.max() == b.n_frames - 1
+        for f in range(b.n_frames):
+            obs = b.obs[b.frame_index == f].numpy()
+            hits = [s for s in range(w.n_scenes) if w.get_scene(s).obs.shape == obs.shape
+                    and np.array_equal(w.get_scene(s).obs, obs)]
+            assert len(hits) == 1
+            seen.append(hits[0])
+    assert sorted(seen) == list(range(30)) and seen != list(range(30))
+    again = [b.obs for b in SceneBatcher(w, 7, generator=torch.Generator().manual_seed(1))]
+    first = [b.obs for b in SceneBatcher(w, 7, generator=torch.Generator().manual_seed(1))]
+    assert all(torch.equal(a, b) for a, b in zip(again, first))
+    fb = full_batch(w)
+    assert fb.n_frames == 30 and np.array_equal(fb.obs.numpy(), w.obs)
+
+
+def test_augment_moves_whole_scenes_rigidly():
+    w = synthetic(12, 1)
+    b = full_batch(w)
+    a = Augment(rotate=True, reflect=True)(b, torch.Generator().manual_seed(0))
+    p, q = torch.cat([b.obs, b.fut], 1), torch.cat([a.obs, a.fut], 1)
+    for f in range(b.n_frames):
+        x, y = p[b.frame_index == f].reshape(-1, 2).double(), q[b.frame_index == f].reshape(-1, 2).double()
+        dx, dy = x - x.mean(0), y - y.mean(0)
+        # One orthogonal map for the whole scene: distances between all points preserved.
+        assert torch.allclose(torch.cdist(dx, dx), torch.cdist(dy, dy), atol=1e-4)
+        m = torch.linalg.lstsq(dx, dy).solution
+        assert torch.allclose(m.T @ m, torch.eye(2, dtype=m.dtype), atol=1e-4)
+    assert not torch.allclose(p, q)
+    assert Augment(rotate=False, reflect=False)(b) is b
+    s = Augment(rotate=False, reflect=False, scale=0.2, translate=1.0, noise=0.01)(
+        b, torch.Generator().manual_seed(0))
+    assert s.obs.shape == b.obs.shape and not torch.allclose(s.fut, b.fut)
+
+
+@pytest.mark.parametrize("cfg", [PishguConfig.edge(), PishguConfig.paper(), PishguConfig.edge(15, 25)])
+def test_fast_forward_matches_module(cfg):
+    torch.manual_seed(0)
+    w = synthetic(10, 2, cfg.t_in, cfg.t_out)
+    b = full_batch(w)
+    m1, m2 = Pishgu(cfg), Pishgu(cfg)
+    m2.load_state_dict(m1.state_dict())
+    p1 = m1(b.obs, b.frame_index, b.n_frames)
+    p2 = train.fast_forward(m2, b.obs, b.frame_index, b.n_frames)
+    assert torch.allclose(p1, p2, rtol=1e-5, atol=1e-5)
+    p1.square().mean().backward()
+    p2.square().mean().backward()
+    for (name, a), bb in zip(m1.named_parameters(), m2.parameters()):
+        assert torch.allclose(a.grad, bb.grad, rtol=1e-3, atol=1e-5 * (1 + a.grad.abs().max())), name
+    for a, bb in zip(m1.buffers(), m2.buffers()):
+        assert torch.allclose(a.double(), bb.double(), atol=1e-6)
+
+
+def test_losses():
+    p, t = torch.zeros(3, 4, 2), torch.ones(3, 4, 2)
+    assert math.isclose(float(train.loss_fn(p, t, "l2")), math.sqrt(2), rel_tol=1e-6)
+    assert math.isclose(float(train.loss_fn(p, t, "l2sum")), 4 * math.sqrt(2), rel_tol=1e-6)
+    assert math.isclose(float(train.loss_fn(p, t, "mse")), 2.0, rel_tol=1e-6)
+    assert float(train.loss_fn(p, t, "smoothl1", 0.1)) == pytest.approx(2 * 0.95)
+
+
+# ---- train -> export -> score, resume, seed -----------------------------------------------
+@pytest.fixture(scope="module")
+def synth_sets():
+    return {"train": synthetic(48, 10), "val": synthetic(12, 11), "test": synthetic(12, 12)}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, synth_sets):
+    run = tmp_path_factory.mktemp("run")
+    return train.fit(OPTS, synth_sets["train"], synth_sets["val"], DOM, run, progress=False)
+
+
+def test_fit_learns_exports_and_scores(trained, synth_sets, tmp_path):
+    h = trained.history
+    assert len(h) == OPTS.epochs and h[-1]["loss"] < h[0]["loss"]
+    assert (trained.run_dir / "best.pt").exists() and (trained.run_dir / "last.pt").exists()
+    assert trained.best_val["ade"] == min(r["val_ade"] for r in h)
+    spec = ModelSpec(name="synthetic", domain=DOM.name, t_in=8, t_out=12, fps=DOM.fps, units="m",
+                     coordinates="synthetic", source="test", licence="Apache-2.0",
+                     parameters=sum(p.numel() for p in trained.model.parameters()), variant="edge")
+    out = tmp_path / "m.onnx"
+    spec = train.export_model(trained.model, spec, out, synth_sets, DOM, {"best_epoch": trained.best_epoch})
+    proto = onnx.load(str(out))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    card = ModelSpec.from_metadata(meta)
+    assert card.metrics["best_epoch"] == trained.best_epoch
+    assert set(card.metrics) >= {"val", "test", "cv_val", "cv_test"}
+    # The file's val score equals the torch model's (eval mode, one call per scene vs batched).
+    torch_val = train.scores(train.predict_torch(trained.model, synth_sets["val"]), synth_sets["val"], DOM)
+    assert card.metrics["val"]["ade"] == pytest.approx(torch_val["ade"], rel=1e-4)
+    assert card.metrics["val"]["ade"] == pytest.approx(trained.best_val["ade"], rel=1e-4)
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    sc = synth_sets["test"].get_scene(0)
+    got = sess.run(None, {"positions": sc.obs})[0]
+    with torch.no_grad():
+        want = trained.model(torch.from_numpy(sc.obs)).numpy()
+    assert np.allclose(got, want, atol=1e-4)
+
+
+def test_seed_reproducible_and_resume(trained, synth_sets, tmp_path):
+    # Same seed -> identical run.
+    again = train.fit(OPTS, synth_sets["train"], synth_sets["val"], DOM, tmp_path / "again", progress=False)
+    assert [r["loss"] for r in again.history] == [r["loss"] for r in trained.history]
+    for a, b in zip(again.model.state_dict().values(), trained.model.state_dict().values()):
+        assert torch.equal(a, b)
+    # Another seed -> another run.
+    other = train.fit(replace(OPTS, seed=4, epochs=1), synth_sets["train"], synth_sets["val"], DOM,
+                      tmp_path / "other", progress=False)
+    assert other.history[0]["loss"] != trained.history[0]["loss"]
+    # Stop after 1 epoch, resume to 3: same as the straight run.
+    part = tmp_path / "part"
+    train.fit(OPTS, synth_sets["train"], synth_sets["val"], DOM, part, progress=False, stop_after=1)
+    assert len((part / "history.jsonl").read_text().splitlines()) == 1
+    resumed = train.fit(OPTS, synth_sets["train"], synth_sets["val"], DOM, part, resume=True,
+                        progress=False, log=lambda m: None)
+    assert [r["loss"] for r in resumed.history] == [r["loss"] for r in trained.history]
+    assert resumed.best_epoch == trained.best_epoch
+    for a, b in zip(resumed.model.state_dict().values(), trained.model.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+# ---- the command line on a slice of ETH/UCY --------------------------------------------------
+@pytest.mark.skipif(not (SHARED / "hotel" / "train").is_dir(), reason="../shared ETH/UCY data absent")
+def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    out = tmp_path / "hotel.onnx"
+    args = parser.parse_args(["train", "--domain", "eth_ucy", "--split", "hotel", "--epochs", "2",
+                              "--max-scenes", "24", "--batch-scenes", "8", "--no-progress",
+                              "--run-dir", str(tmp_path / "run"), "--out", str(out),
+                              "--json", str(tmp_path / "r.json")])
+    assert args.func(args) == 0
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["test"]["scenes"] == 24 and np.isfinite(res["test"]["ade"])
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    card = ModelSpec.from_metadata(meta)
+    assert card.licence == "Apache-2.0" and card.split == "hotel" and card.variant == "edge"
+    assert card.train_command.startswith("python -m export train --domain eth_ucy --split hotel")
+    assert "--max-scenes 24" in card.train_command
+    assert card.metrics["test"]["ade"] == pytest.approx(res["test"]["ade"])
+    assert card.parameters <= 150_000
+    assert len(json.loads((tmp_path / "run" / "result.json").read_text())["command"]) > 0
+    # --resume with nothing left to do re-exports the same best checkpoint.
+    args2 = parser.parse_args(["train", "--domain", "eth_ucy", "--split", "hotel", "--epochs", "2",
+                               "--max-scenes", "24", "--batch-scenes", "8", "--no-progress",
+                               "--run-dir", str(tmp_path / "run"), "--out", str(tmp_path / "b.onnx"),
+                               "--resume"])
+    assert args2.func(args2) == 0
+    meta2 = {p.key: p.value for p in onnx.load(str(tmp_path / "b.onnx")).metadata_props}
+    assert ModelSpec.from_metadata(meta2).metrics["test"] == card.metrics["test"]
