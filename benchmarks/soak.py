@@ -1,13 +1,14 @@
 """Soak test of the streaming layer: many updates with constant track churn.
 
 Feeds ``--updates`` frames (default 100k) to a :class:`pishgu_edge.tracks.TrackStream`,
-with about ``--live`` tracks alive at any time whose ids are constantly replaced (each
-track ends with probability ``--churn`` per frame and a fresh id takes its place), missed
-detections (``--miss``) and a jittery camera clock. Reports memory (tracemalloc's traced
-bytes and the process RSS, sampled at intervals; the target is flat after warm-up) and
-per-update latency percentiles. Memory is sampled right after ``gc.collect()``, which also
-empties CPython's object free lists (up to 2000 spare tuples per size), so what is left is
-what the stream really holds; latency includes the sample points (one in ``n/samples``).
+with about ``--live`` tracks alive at any time whose ids are constantly replaced (tracks
+live ``--lifetime`` seconds on average; a fresh id takes an ended track's place at once),
+missed detections (``--miss``) and a jittery camera clock. Reports memory (tracemalloc's
+traced bytes and the process RSS, sampled at intervals; the target is flat after warm-up)
+and per-update latency percentiles (timed around ``update_arrays`` alone, predict_fn
+included). Memory is sampled right after ``gc.collect()``, which also empties CPython's
+object free lists (up to 2000 spare tuples per size), so what is left is what the stream
+really holds. tracemalloc slows every allocation: take latencies with ``--no-tracemalloc``.
 
 The predictor is the real model (``Predictor(--model)``) when it can be loaded, else --
 or with ``--stub`` -- a numpy constant-velocity stand-in of the same shapes.
@@ -73,8 +74,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--updates", type=int, default=100_000, help="frames to feed (default 100000)")
     ap.add_argument("--live", type=int, default=20, help="tracks alive at any time (default 20)")
-    ap.add_argument("--churn", type=float, default=0.02,
-                    help="per-frame probability that a track ends and a new id replaces it (default 0.02)")
+    ap.add_argument("--lifetime", type=float, default=20.0,
+                    help="mean track lifetime in seconds; an ended track's id is replaced by a new one at "
+                         "once (default 20: at 2.5 FPS a track ends with probability 0.02 per frame)")
     ap.add_argument("--miss", type=float, default=0.05, help="per-detection miss probability (default 0.05)")
     ap.add_argument("--camera-fps", type=float, default=None,
                     help="camera frame rate (default: the model's, so every frame is a model frame)")
@@ -87,11 +89,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="also write the figures to this file")
     args = ap.parse_args(argv)
-    if args.updates < 10 or args.live < 1:
-        ap.error("--updates must be >= 10 and --live >= 1")
+    if args.updates < 10 or args.live < 1 or not args.lifetime > 0:
+        ap.error("--updates must be >= 10, --live >= 1 and --lifetime > 0")
 
     predict, t_in, t_out, fps, desc = load_predictor(args)
     cam = args.camera_fps or fps
+    churn = min(1.0, 1.0 / (args.lifetime * cam))  # per-frame end probability
     calls = [0]
 
     def counted(windows):
@@ -105,7 +108,8 @@ def main(argv=None) -> int:
     vel = rng.normal(size=(args.live, 2)) * 1.2
     ids = np.arange(args.live, dtype=np.int64)
     next_id = args.live
-    lat = np.zeros(n, dtype=np.int64)
+    lat = np.empty(n, dtype=np.int64)
+    lat.fill(0)  # touch every page now, or RSS grows by 8 bytes an update as the buffer fills
     every = max(1, n // args.samples)
     marks = []  # (update index, traced bytes, rss bytes)
     predicted = 0
@@ -115,7 +119,7 @@ def main(argv=None) -> int:
         tracemalloc.start()
     t_wall = time.perf_counter()
     for i in range(n):
-        ended = rng.random(args.live) < args.churn
+        ended = rng.random(args.live) < churn
         if ended.any():
             k = int(ended.sum())
             ids[ended] = np.arange(next_id, next_id + k)
@@ -160,8 +164,9 @@ def main(argv=None) -> int:
     figures["rss_bytes_after_warmup"] = {"first": rss[0], "last": rss[-1], "growth": rss[-1] - rss[0]}
 
     print("soak: %s" % desc)
-    print("  %d updates (camera %.3g FPS -> model %.3g FPS), ~%d live tracks, %d ids seen, %d live at end, "
-          "%d buffer rows" % (n, cam, fps, args.live, next_id, len(stream), stream.capacity))
+    print("  %d updates (camera %.3g FPS -> model %.3g FPS, %.0f s of video), ~%d live tracks (mean life %.3g s), "
+          "%d ids seen, %d live at end, %d buffer rows"
+          % (n, cam, fps, n / cam, args.live, args.lifetime, next_id, len(stream), stream.capacity))
     print("  predict_fn calls %d, predictions returned %d, wall %.1f s" % (calls[0], predicted, wall))
     print("  latency per update (us): p50 %(p50).1f  p90 %(p90).1f  p99 %(p99).1f  p99.9 %(p99.9).1f"
           % figures["latency_us"] + "  max %.1f" % figures["latency_us_max"]
@@ -169,7 +174,8 @@ def main(argv=None) -> int:
     print("  memory samples (update, traced KiB, RSS MiB):")
     for i, traced, r in marks:
         flag = "" if i >= warm else "  (warm-up)"
-        print("    %7d  %9.1f  %8.2f%s" % (i, traced / 1024, r / 2 ** 20, flag))
+        shown = "-" if args.no_tracemalloc else "%.1f" % (traced / 1024)
+        print("    %7d  %9s  %8.2f%s" % (i, shown, r / 2 ** 20, flag))
     if not args.no_tracemalloc:
         g = figures["traced_bytes_after_warmup"]
         print("  traced after warm-up: first %.1f KiB, last %.1f KiB, range %.1f..%.1f KiB, growth %+.1f KiB"

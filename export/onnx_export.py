@@ -82,13 +82,14 @@ def _leaky_pm(slope: float) -> float:
     return 1.0 + slope
 
 
-def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int) -> str:
-    """CBAM on a channels-last map x (n * rows, channels); returns (n * keep_rows, channels).
+def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int):
+    """CBAM on a channels-last map x (n * rows, channels); returns (n * keep_rows, channels), or for
+    one row the channel-gated map (n, C) and the spatial gate (n, 1) apart.
 
     No reduction over a middle axis and no Concat: the channel gate's mean over rows is a product of
-    the flattened map with W1 / rows stacked `rows` times, the spatial gate's mean over channels a
-    product with the (BatchNorm-folded) band matrix spread over the channels; only the two maxima
-    are reductions. Rows beyond `keep_rows` (never read by the next convolution) are dropped.
+    the flattened map with W1 / rows stacked `rows` times; the spatial gate reduces over the last
+    axis only (max and sum), then applies the (BatchNorm-folded) band matrix as products. Rows beyond
+    `keep_rows` (never read by the next convolution) get no spatial gate and are dropped.
     """
     mlp = cbam.ChannelGate.mlp
     w1, b1, w2, b2 = _np(mlp[1].weight), _np(mlp[1].bias), _np(mlp[3].weight), _np(mlp[3].bias)
@@ -106,7 +107,6 @@ def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: in
         hidden = g.gemm(x, w1.T, b1, act="Relu")
         gated = g.op("Mul", x, g.gemm(hidden, 2 * w2.T, 2 * b2, act="Sigmoid"))  # (n, C)
         peak = g.op("ReduceMax", gated, g.const([1]), keepdims=1)  # (n, 1)
-        flat = gated
     else:
         x3 = g.reshape(x, [-1, rows, channels])
         flat = g.reshape(x, [-1, rows * channels])
@@ -115,13 +115,15 @@ def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: in
         gate = g.gemm(h_max, w2.T, c=g.gemm(h_avg, w2.T, 2 * b2), act="Sigmoid")  # (n, C)
         gated = g.op("Mul", x3, g.op("Unsqueeze", gate, g.const([1])))  # (n, rows, C)
         peak = g.op("ReduceMax", gated, g.const([2]), keepdims=0)  # (n, rows)
-        flat = g.reshape(gated, [-1, rows * channels])
     # Spatial gate: a 7x7 conv over [max, mean] of one-column maps is a banded rows x rows product.
-    spread = np.repeat(band[1] / channels, channels, axis=0)  # (rows * C, rows): mean over channels, then band
-    mean_part = g.gemm(flat, spread[:, :keep_rows], np.full(keep_rows, shift))
+    if rows > 1:  # a sum over the last axis, then the band (faster than one product with few columns)
+        sums = g.op("ReduceSum", gated, g.const([2]), keepdims=0)  # (n, rows)
+        mean_part = g.gemm(sums, band[1][:, :keep_rows] / channels, np.full(keep_rows, shift))
+    else:
+        mean_part = g.gemm(gated, np.full((channels, 1), band[1][0, 0] / channels), np.full(1, shift))
     spatial = g.gemm(peak, band[0][:, :keep_rows], c=mean_part, act="Sigmoid")  # (n, keep_rows)
     if rows == 1:
-        return g.op("Mul", gated, spatial)
+        return gated, spatial  # the caller scales the next product's output instead
     if keep_rows < rows:
         gated = g.rows(gated, 0, keep_rows)
     out = g.op("Mul", gated, g.op("Unsqueeze", spatial, g.const([2])))  # (n, keep_rows, C)
@@ -227,7 +229,7 @@ def build_graph(model: Pishgu) -> onnx.ModelProto:
     m = g.gemm(g.reshape(patches, [-1, 12]), w_a, _np(model.conv2Da.bias), act="LeakyRelu", alpha=leaky)
     m = _cbam(g, m, model.cbam1, h1, 64, 2 * h2)
     m = _cbam(g, _conv_pairs(g, m, model.conv2Db, leaky), model.cbam2, h2, 128, 2 * h3)
-    m = _cbam(g, _conv_pairs(g, m, model.conv2Dc, leaky), model.cbam3, h3, 256, 1)
+    m = _cbam(g, _conv_pairs(g, m, model.conv2Dc, leaky), model.cbam3, h3, 256, 1)  # (gated, gate)
 
     # 1x1 conv to 2 T_out steps, then the cumulative sum as an upper-triangular product (folded into
     # the conv when there is no activation between them), the constant-velocity residual
@@ -241,25 +243,34 @@ def build_graph(model: Pishgu) -> onnx.ModelProto:
         for k in range(c.t_out):
             ramp[2 * (t - 1): 2 * t, 2 * k: 2 * k + 2] += (k + 1) * np.eye(2)
             ramp[2 * (t - 2): 2 * (t - 1), 2 * k: 2 * k + 2] -= (k + 1) * np.eye(2)
+    # The last spatial gate is one number per subject, s: conv_d(gated * s) = s * (gated @ W) + b, so
+    # the scaling happens on the 2 T_out outputs instead of the 256 channels.
+    gated, spatial = m
     if c.output_activation:
-        steps = g.gemm(m, w_d, b_d, act="LeakyRelu", alpha=leaky)
-        w_off, b_off = cumsum, None
+        scaled = g.op("Mul", g.op("MatMul", gated, g.const(w_d, "conv_d")), spatial)
+        steps = g.op("LeakyRelu", g.op("Add", scaled, g.const(b_d, "conv_d_b")), alpha=leaky)
+    else:  # the cumulative sum folds into the conv
+        offsets = g.op("Mul", g.op("MatMul", gated, g.const(w_d @ cumsum, "conv_d")), spatial)
+        b_off = b_d @ cumsum
+    if axes is None:  # offsets are in world axes: future = offsets + last position (src is x_flat)
+        if c.output_activation:
+            future = g.gemm(steps, cumsum, c=g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end")))
+        else:
+            future = g.op("Add", offsets, g.gemm(x_flat, pre @ ramp + to_end, b_off, name="to_end"))
     else:
-        steps, w_off, b_off = m, w_d @ cumsum, b_d @ cumsum
-    if axes is None:  # offsets are in world axes: future = offsets + last position
-        extra = g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end"))  # src is x_flat here
-        future = g.gemm(steps, w_off, b_off, c=extra)
-    else:
-        # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy, o = local offsets.
+        if c.output_activation:
+            offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
+            if c.cv_residual:
+                offsets = g.op("Add", offsets, g.op("MatMul", src, g.const(pre @ ramp, "cv")))
+        elif c.cv_residual:
+            offsets = g.op("Add", offsets, g.gemm(src, pre @ ramp, b_off, name="cv"))
+        else:
+            offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))
+        # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy + last position.
         swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
         for k in range(c.t_out):
             swap_out[2 * k + 1, 2 * k] = -1.0
             swap_out[2 * k, 2 * k + 1] = 1.0
-        if c.cv_residual:
-            bias = np.zeros(n_out) if b_off is None else b_off
-            offsets = g.gemm(steps, w_off, c=g.gemm(src, pre @ ramp, bias, name="cv"))
-        else:
-            offsets = g.gemm(steps, w_off, b_off)
         spread_out = np.zeros((2, 2 * n_out))
         spread_out[0, :n_out], spread_out[1, n_out:] = 1.0, 1.0
         rotated = g.op("Mul", g.op("MatMul", offsets, g.const(np.concatenate([np.eye(n_out), swap_out], 1), "rot")),

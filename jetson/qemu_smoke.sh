@@ -6,9 +6,10 @@
 #   2. mounts binfmt_misc and registers qemu-aarch64 when they are not already there;
 #   3. unpacks a cached arm64 Debian bookworm tree (python3.11 + two venvs with PyPI's aarch64
 #      wheels), building it first with `debootstrap --foreign` + second stage under qemu when the
-#      cache is absent (about 5 minutes; the tarball lives OUTSIDE the repo, see CACHE below);
+#      cache is absent (5 to 25 minutes, by load; the tarball lives OUTSIDE the repo, see CACHE below);
 #   4. copies the project source in and `pip install --no-deps`es it into each venv, offline;
-#   5. runs `pishgu-edge info` and jetson/smoke.py (Predictor(MODEL).predict) in each venv, with
+#   5. runs `pishgu-edge info`, jetson/smoke.py (Predictor(MODEL).predict) and, in route current,
+#      a short `pishgu-edge bench --domain ngsim` (the image's default command) in each venv, with
 #      the emulated CPU set to a Cortex-A57 (Jetson Nano's core, ARMv8.0) by default, and checks
 #      shape, finiteness and agreement with the same prediction made here on x86;
 #   6. leaves the host as found (trap): unmounts what it mounted, unregisters qemu-aarch64 and
@@ -30,6 +31,9 @@
 #   - pip in the tree must trust the host pip's CA bundle: it is copied in with the host pip's
 #     http(s) index settings (only while building the cache; runs are offline).
 #
+# Usage: jetson/qemu_smoke.sh            run the smoke test
+#        jetson/qemu_smoke.sh --cleanup  only undo what a run killed by SIGKILL left behind
+#
 # Environment knobs:
 #   PISHGU_SRC            project source to install (default: this repo)
 #   PISHGU_ARM64_CACHE    cache folder (default /var/cache/pishgu-edge-arm64)
@@ -37,6 +41,10 @@
 #   PISHGU_ARM64_ROUTES   routes to run (default "current jp5")
 #   PISHGU_QEMU_CPU       emulated CPU (default cortex-a57; e.g. cortex-a76, max)
 #   PISHGU_SMOKE_MODEL    bundled model to predict with (default eth-paper)
+#   PISHGU_SMOKE_BENCH    options of a short `pishgu-edge bench --domain ngsim` in route current
+#                         (default "--frames 3 --warmup 1 --no-progress"; empty: no bench)
+#   PISHGU_ARM64_WORKAROUNDS  default "cpuinfo sys" (fake arm64 /proc/cpuinfo, mounted /sys);
+#                         set it to less to re-check whether a newer qemu still needs them
 #   PISHGU_HOST_PYTHON    x86 python for the reference (needs numpy + onnxruntime); default:
 #                         a venv in the cache with the same numpy/onnxruntime as route current
 #   PISHGU_DEBIAN_MIRROR  Debian mirror for debootstrap (default: the host's apt source)
@@ -59,6 +67,8 @@ CACHE=${PISHGU_ARM64_CACHE:-/var/cache/pishgu-edge-arm64}
 ROUTES=${PISHGU_ARM64_ROUTES:-current jp5}
 QEMU_CPU_RUN=${PISHGU_QEMU_CPU:-cortex-a57}
 MODEL=${PISHGU_SMOKE_MODEL:-eth-paper}
+BENCH=${PISHGU_SMOKE_BENCH---frames 3 --warmup 1 --no-progress}
+WORKAROUNDS=${PISHGU_ARM64_WORKAROUNDS-cpuinfo sys}
 BINFMT=/proc/sys/fs/binfmt_misc
 T0=$SECONDS
 unset QEMU_CPU  # set again, on purpose, for the smoke runs only
@@ -160,6 +170,11 @@ if [[ -f $CACHE/.binfmt-owner ]]; then
   fi
 fi
 
+if [[ ${1:-} == --cleanup ]]; then  # after a run was killed: the trap undoes what it recorded
+  say "cleanup only: binfmt_misc mounted by a dead run: $BINFMT_MOUNTED, registered: $BINFMT_REGISTERED"
+  exit 0
+fi
+
 # ---------------------------------------------------------------- binfmt_misc + qemu-aarch64
 if [[ $NATIVE == 0 ]]; then
   if ! mountpoint -q "$BINFMT"; then
@@ -209,11 +224,15 @@ mount_tree() {  # proc with a fake arm64 cpuinfo, read-only sysfs, the host's /d
   local root=$1
   mount -t proc proc "$root/proc" || die "mount proc in $root"
   MOUNTS+=("$root/proc")
-  fake_cpuinfo >"$root/etc/pishgu-arm64-cpuinfo"
-  mount --bind "$root/etc/pishgu-arm64-cpuinfo" "$root/proc/cpuinfo" || die "mount fake cpuinfo"
-  MOUNTS+=("$root/proc/cpuinfo")
-  mount -t sysfs -o ro,nosuid,nodev,noexec sysfs "$root/sys" || die "mount sysfs in $root"
-  MOUNTS+=("$root/sys")
+  if [[ " $WORKAROUNDS " == *" cpuinfo "* ]]; then
+    fake_cpuinfo >"$root/etc/pishgu-arm64-cpuinfo"
+    mount --bind "$root/etc/pishgu-arm64-cpuinfo" "$root/proc/cpuinfo" || die "mount fake cpuinfo"
+    MOUNTS+=("$root/proc/cpuinfo")
+  fi
+  if [[ " $WORKAROUNDS " == *" sys "* ]]; then
+    mount -t sysfs -o ro,nosuid,nodev,noexec sysfs "$root/sys" || die "mount sysfs in $root"
+    MOUNTS+=("$root/sys")
+  fi
   mount --bind /dev "$root/dev" || die "bind-mount /dev in $root"
   MOUNTS+=("$root/dev")
 }
@@ -305,7 +324,7 @@ build_cache() {
     say "venv $r: pip install ${ROUTE_REQS[$r]} (+ build backend: $BREQ)"
     # shellcheck disable=SC2086  # the requirement lists are word lists on purpose
     { in_tree "$tree" python3 -m venv "/opt/venv-$r" &&
-      in_tree "$tree" "/opt/venv-$r/bin/pip" install --progress-bar off -U pip setuptools wheel &&
+      in_tree "$tree" "/opt/venv-$r/bin/pip" install --progress-bar off -U setuptools wheel &&
       in_tree "$tree" "/opt/venv-$r/bin/pip" install --progress-bar off ${ROUTE_REQS[$r]} $BREQ &&
       in_tree "$tree" sh -c "/opt/venv-$r/bin/pip freeze > /opt/venv-$r/pishgu-freeze.txt"; } >>"$log" 2>&1 ||
       { tail -n 30 "$log"; die "pip install in venv $r failed"; }
@@ -321,6 +340,10 @@ build_cache() {
 }
 
 WORK=$(mktemp -d /var/tmp/pishgu-arm64.XXXXXX)
+# The tree lives in a tmpfs: unpacking is quicker and removing it is one umount (an rm -rf of
+# its ~20k files takes a minute on a busy disk).
+# remove_tree (in the trap) unmounts it.
+mount -t tmpfs -o size=6g,mode=0755 pishgu-arm64 "$WORK" || say "no tmpfs: the tree goes to disk"
 echo $$ >"$WORK/.owner"
 TREE=$WORK/root
 mkdir "$TREE"
@@ -405,6 +428,19 @@ for r in $ROUTES; do
   if ! "$HOSTPY" "$HERE/smoke.py" compare "$WORK/ref-x86.npz" "$TREE/smoke/out-$r.npz" | sed 's/^/  /'; then
     echo "FAIL route $r: arm64 and x86 predictions disagree"
     FAILED+=("$r"); continue
+  fi
+  if [[ $r == current && -n $BENCH ]]; then
+    # The image's default command (bench --domain ngsim), cut to a few frames: emulated timings
+    # mean nothing, but it must run.
+    # shellcheck disable=SC2086
+    if ! in_tree "$TREE" "$v/bin/pishgu-edge" bench --domain ngsim $BENCH >"$log" 2>&1; then
+      sed 's/^/    /' "$log"
+      echo "FAIL route $r: pishgu-edge bench --domain ngsim $BENCH"
+      FAILED+=("$r"); continue
+    fi
+    echo "    (emulated CPU: the bench's timings below say nothing about a Jetson)"
+    sed 's/^/    | /' "$log"
+    echo "PASS route $r: pishgu-edge bench --domain ngsim $BENCH"
   fi
   echo "PASS route $r ($((SECONDS - t_r)) s)"
 done

@@ -52,14 +52,17 @@ Eviction and bounds
     doubling up to what the live tracks need, never beyond ``max_tracks`` rows.
 Errors
     Every input problem (timestamp not a finite real, not strictly after the previous
-    accepted one; detections of the wrong type, shape or dtype; NaN/inf or absurd
-    coordinates (``|x| > COORD_LIMIT``); unhashable, NaN or duplicate ids; too many ids)
+    accepted one, or more than 2**50 model steps from the origin; detections of the
+    wrong type, shape or dtype; NaN/inf or absurd coordinates (``|x| > COORD_LIMIT``);
+    unhashable, NaN or duplicate ids; more than ``max_tracks`` ids in one update)
     raises :class:`~pishgu_edge.errors.InputError` naming what was wrong and what was
     expected, and leaves the stream exactly as it was: everything is validated before
-    anything is changed. A ``predict_fn`` that raises propagates its exception; one
-    that returns the wrong shape or non-finite values raises
-    :class:`~pishgu_edge.errors.ModelError`. In both cases the (valid) detections of that
-    update are kept and the next update predicts afresh. Accepted calls never return NaN.
+    anything is changed. A ``predict_fn`` that raises (any Exception, even an InputError
+    of its own, e.g. a speed check), or returns the wrong shape or non-finite values,
+    makes the update raise :class:`~pishgu_edge.errors.ModelError` (the original chained
+    as ``__cause__``): the (valid) detections of that update are kept and the next update
+    predicts afresh. So InputError always means "rejected, nothing changed" and
+    ModelError "accepted, but no prediction". Accepted calls never return NaN.
 Threads
     ``update``, ``update_arrays`` and the inspection methods are serialized by an
     internal lock, so one stream may be fed from several threads; ``predict_fn`` is
@@ -69,6 +72,7 @@ Threads
 """
 from __future__ import annotations
 
+import collections.abc
 import math
 import numbers
 import threading
@@ -86,6 +90,7 @@ COORD_LIMIT = 1e9
 
 _SNAP = 1e-4  # grid steps: a detection this close to a grid point counts as on it
 _NO_SAMPLE = -(2 ** 62)  # _last_k of a track without samples (and of a free slot)
+_MAX_STEPS = float(2 ** 50)  # |timestamp - origin| * fps beyond this is refused
 _PADS = ("velocity", "repeat")
 
 PredictFn = Callable[[np.ndarray], Any]
@@ -125,7 +130,7 @@ class StreamResult:
                             ("positions", positions), ("observed", observed), ("_index", None)):
             object.__setattr__(self, name, value)
         for arr in (times, positions, observed):
-            arr.flags.writeable = False
+            arr.setflags(write=False)  # (not .flags.writeable = ...: that drifts memory in numpy 2.x)
 
     def __setattr__(self, name: str, value: Any) -> None:
         raise AttributeError("StreamResult is read-only")
@@ -186,7 +191,7 @@ def _check_ids(ids: Any) -> List[Hashable]:
         if ids.ndim != 1:
             raise InputError("ids must be one-dimensional (n,), got an array of shape %s" % (ids.shape,))
         ids = ids.tolist()  # numpy scalars -> Python ones (np.int64(3) is stored as 3)
-    elif isinstance(ids, (str, bytes, Mapping, set, frozenset)) or not hasattr(ids, "__iter__"):
+    elif isinstance(ids, (str, bytes, collections.abc.Mapping, set, frozenset)) or not hasattr(ids, "__iter__"):
         raise InputError("ids must be an ordered sequence of track ids (list, tuple or 1-D array), got %s"
                          % type(ids).__name__)
     else:
@@ -242,7 +247,7 @@ def _check_xy(xy: Any, ids: Sequence[Hashable]) -> np.ndarray:
 
 
 def _detections_to_arrays(detections: Any) -> Tuple[List[Hashable], Any]:
-    if not isinstance(detections, Mapping):
+    if not isinstance(detections, collections.abc.Mapping):
         raise InputError("detections must be a mapping {track_id: (x, y)}, got %s; use update_arrays for "
                          "arrays" % type(detections).__name__)
     ids = list(detections.keys())
@@ -405,12 +410,15 @@ class TrackStream:
         n = len(ids)
         if n > self.max_tracks:
             raise InputError("update holds %d track ids, more than max_tracks=%d" % (n, self.max_tracks))
+        origin = t if self._origin is None else self._origin
+        u = (t - origin) * self.fps
+        if not abs(u) <= _MAX_STEPS:  # grid indices must stay exact (and fit int64)
+            raise InputError("timestamp %r is too far from the grid origin %r: at most %g model steps (%g s) "
+                             "apart" % (t, origin, _MAX_STEPS, _MAX_STEPS / self.fps))
 
         # -------- mutation
-        if self._origin is None:
-            self._origin = t
+        self._origin = origin
         self._last_t = t
-        u = (t - self._origin) * self.fps
         on_grid = abs(u - round(u)) <= _SNAP
         if on_grid:
             u = float(round(u))
@@ -526,7 +534,11 @@ class TrackStream:
                 back = np.arange(t_in - h, 0, -1, dtype=np.float64)
                 windows[rows, : t_in - h] = first[:, None, :] - back[None, :, None] * vel[:, None, :]
         windows32 = np.ascontiguousarray(windows, dtype=np.float32)
-        out = self._predict_fn(windows32)
+        try:
+            out = self._predict_fn(windows32)
+        except Exception as exc:  # never an InputError from here: that would claim "state unchanged"
+            raise ModelError("predict_fn failed on a frame of %d tracks (%s: %s); this update's detections "
+                             "were kept" % (r, type(exc).__name__, exc)) from exc
         try:
             out = np.asarray(out)
         except Exception:

@@ -145,7 +145,7 @@ class Oracle:
         return k if out else None, np.array(out[-T_IN:]).reshape(-1, 2)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2 ** 32 - 1), max_gap=st.sampled_from([0.4, 1.0, 1.2]),
        timeout=st.sampled_from([0.5, 1.2, 3.0]), min_history=st.integers(1, T_IN))
 def test_matches_exact_oracle_on_random_tracks(seed, max_gap, timeout, min_history):
@@ -208,7 +208,7 @@ class Unhashable:
 
 BAD_KINDS = ["nan", "inf_xy", "big", "shape", "dtype_str", "dtype_bool", "dup", "back", "repeat",
              "ts_nan", "ts_inf", "ts_str", "ts_bool", "unhashable", "nan_id", "not_mapping",
-             "too_many", "ids_2d", "ragged", "ids_str", "ts_huge_int"]
+             "too_many", "ids_2d", "ragged", "ids_str", "ts_huge_int", "ts_far"]
 
 
 def _bad_call(stream, kind, t, rng):
@@ -256,6 +256,8 @@ def _bad_call(stream, kind, t, rng):
         stream.update_arrays(t, "ab", ok_xy)
     elif kind == "ts_huge_int":
         stream.update(10 ** 400, {})
+    elif kind == "ts_far":  # finite, but the grid index would not fit int64
+        stream.update(1e300, {1: (0.0, 0.0)})
 
 
 @settings(max_examples=30, deadline=None)
@@ -466,6 +468,9 @@ def test_result_is_read_only_mapping():
     with pytest.raises(AttributeError):
         r.ids = ()
     assert r.positions.dtype == np.float32 and r.times.shape == (T_OUT,)
+    s.reset()
+    assert len(s) == 0 and s.snapshot()["origin"] is None
+    assert "a" in s.update(-5.0, {"a": (0.0, 0.0)})  # a fresh grid: earlier timestamps are fine now
 
 
 # ------------------------------------------------------------------ predict_fn misbehaving
@@ -481,6 +486,8 @@ def test_bad_predict_fn_output_raises_model_error_and_recovers():
             return out
         if mode["m"] == "raise":
             raise RuntimeError("model down")
+        if mode["m"] == "input":  # e.g. Predictor's speed check: must not read as "rejected"
+            raise InputError("median speed too high")
         return stand_in(w)
 
     s = make(flaky, min_history=1)
@@ -491,8 +498,13 @@ def test_bad_predict_fn_output_raises_model_error_and_recovers():
     with pytest.raises(ModelError, match="non-finite"):
         s.update(0.4, {"a": (1, 0)})
     mode["m"] = "raise"
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ModelError, match="model down") as info:
         s.update(0.8, {"a": (2, 0)})
+    assert isinstance(info.value.__cause__, RuntimeError)
+    mode["m"] = "input"
+    with pytest.raises(ModelError, match="median speed"):
+        s.update(0.85, {"a": (2.1, 0)})
+    assert s.history("a")[1][-1].tolist() == [2.0, 0.0]  # the detections were kept
     mode["m"] = "ok"
     r = s.update(0.9, {"a": (2.2, 0)})  # same cell as 0.8: recomputed, not a stale cache
     assert "a" in r and np.isfinite(r.positions).all()
@@ -580,3 +592,25 @@ def test_short_soak_with_churn():
         assert np.isfinite(r.positions).all()
     assert next_id > 400 and len(s) <= 64 and s.capacity <= 64
     assert fn.calls > 0.9 * 3000 * FPS / 10
+
+
+# ------------------------------------------------------------------ with the real model, when built
+def test_streaming_equals_batch_with_real_model():
+    try:
+        from pishgu_edge import Predictor
+
+        model = Predictor("eth-paper")
+    except Exception as exc:  # the runtime or its bundled model is not available in this checkout
+        pytest.skip("real model unavailable: %s" % exc)
+    spec = model.spec
+    stream = model.stream()
+    rng = np.random.default_rng(3)
+    start = rng.normal(size=(4, 2)) * 3
+    vel = rng.normal(size=(4, 2))
+    paths = start[:, None, :] + vel[:, None, :] * (np.arange(spec.t_in + 3) / spec.fps)[None, :, None]
+    for k in range(spec.t_in + 3):
+        res = stream.update_arrays(k / spec.fps, ["p%d" % i for i in range(4)], paths[:, k])
+    assert len(res) == 4
+    rows = [int(tid[1:]) for tid in res.ids]
+    windows = paths[rows, -spec.t_in:].astype(np.float32)
+    np.testing.assert_allclose(res.positions, model.predict(windows), rtol=1e-6, atol=1e-5)

@@ -1,0 +1,172 @@
+"""CI latency regression check: model frame time relative to a fixed reference workload.
+
+    python benchmarks/regression.py                    # check against benchmarks/latency_baseline.json
+    python benchmarks/regression.py --update-baseline  # refresh the baseline (commit the JSON)
+
+A raw time means nothing across machines, so each case measures a ratio: the model's frame time
+divided by the time of a fixed onnxruntime reference graph (a 158 x 256 x 256 Gemm + Sigmoid + Mul
++ ReduceMax chain, the model's mix of products and elementwise passes) timed in the same process,
+one intra-op thread each, in CPU time of the calling thread (immune to preemption by other
+processes, which wall time on a shared machine is not). Model and reference alternate in short
+bursts (interleaved rounds) so that machine noise hits both; the figure is the median over rounds
+of the per-round ratio.
+
+Cases (see CASES): the NGSIM paper model on 158-subject frames (the paper's mean) and the ETH paper
+model on 3-subject frames (per-call overhead), both through the public ``Predictor``.
+
+Exit status 1 when a case's ratio exceeds its baseline by more than the tolerance (default 30%,
+stored in the baseline), 0 otherwise; a case much faster than its baseline is reported (refresh
+the baseline then). Runs in a few seconds.
+
+``--slowdown F`` runs the model F times per timed frame: a known injected regression, used by
+tests/test_regression.py to show that the check fails (F=3) and passes otherwise. ``--model``
+swaps in another model file for every case.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+BASELINE = ROOT / "benchmarks" / "latency_baseline.json"
+CASES = {"ngsim-paper@158": ("ngsim-paper", 158), "eth-paper@3": ("eth-paper", 3)}
+TOLERANCE = 0.30
+
+
+def reference_session():
+    """A fixed onnxruntime graph of about the model's size and mix, one thread."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    inits = [numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w1"),
+             numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w2"),
+             numpy_helper.from_array(np.zeros(256, np.float32), "b"),
+             numpy_helper.from_array(np.array([1], np.int64), "axis")]
+    nodes = [helper.make_node("Gemm", ["x", "w1", "b"], ["h"]),
+             helper.make_node("LeakyRelu", ["h"], ["a"], alpha=0.01),
+             helper.make_node("Gemm", ["a", "w2", "b"], ["g"]),
+             helper.make_node("Sigmoid", ["g"], ["s"]),
+             helper.make_node("Mul", ["a", "s"], ["m"]),
+             helper.make_node("ReduceMax", ["m", "axis"], ["y"], keepdims=1)]
+    graph = helper.make_graph(nodes, "reference", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, 256])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    proto.ir_version = 8
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    x = rng.normal(size=(158, 256)).astype(np.float32)
+    return lambda: session.run(None, {"x": x})
+
+
+def _burst(fn, calls: int) -> float:
+    """Median CPU time of the calling thread per call: with one intra-op thread onnxruntime runs on the
+    caller, and CPU time does not count the time other processes hold the core (wall time does)."""
+    clock = time.thread_time
+    times = []
+    for _ in range(calls):
+        t0 = clock()
+        fn()
+        times.append(clock() - t0)
+    return float(np.median(times))
+
+
+def measure(model_override=None, slowdown: int = 1, rounds: int = 15, calls: int = 25) -> dict:
+    from pishgu_edge import Predictor
+    from pishgu_edge.bench import synthetic_frames
+    from pishgu_edge.evaluate import model_domain
+
+    reference = reference_session()
+    out = {}
+    for case, (model, subjects) in CASES.items():
+        predictor = Predictor(model_override or model, threads=1)
+        frame = synthetic_frames(model_domain(predictor.spec), [subjects], np.random.default_rng(0))[0]
+
+        def run_model(predictor=predictor, frame=frame):
+            for _ in range(slowdown):
+                predictor.predict(frame)
+
+        for _ in range(10):
+            run_model()
+            reference()
+        ratios, model_ms, ref_ms = [], [], []
+        for _ in range(rounds):
+            m = _burst(run_model, calls)
+            r = _burst(reference, calls)
+            ratios.append(m / r)
+            model_ms.append(m * 1e3)
+            ref_ms.append(r * 1e3)
+        out[case] = {"ratio": float(np.median(ratios)), "model_ms": float(np.median(model_ms)),
+                     "reference_ms": float(np.median(ref_ms)),
+                     "spread": float(np.percentile(ratios, 75) / np.percentile(ratios, 25))}
+    return out
+
+
+def _machine() -> dict:
+    import onnxruntime as ort
+
+    from pishgu_edge.bench import cpu_model
+
+    return {"cpu": cpu_model(), "onnxruntime": ort.__version__, "python": platform.python_version()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--baseline", type=Path, default=BASELINE)
+    parser.add_argument("--update-baseline", action="store_true", help="write the measured ratios as the baseline")
+    parser.add_argument("--tolerance", type=float, help=f"allowed slowdown (default: the baseline's, else {TOLERANCE})")
+    parser.add_argument("--slowdown", type=int, default=1, metavar="F", help="inject: run the model F times per frame")
+    parser.add_argument("--model", help="model file or name to use for every case instead of the bundled ones")
+    parser.add_argument("--rounds", type=int, default=15)
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    measured = measure(args.model, max(1, args.slowdown), args.rounds)
+    if args.update_baseline:
+        data = {"tolerance": args.tolerance if args.tolerance is not None else TOLERANCE,
+                "cases": {k: {"ratio": round(v["ratio"], 4), "model_ms": round(v["model_ms"], 4)}
+                          for k, v in measured.items()},
+                "machine": _machine(), "updated": time.strftime("%Y-%m-%d"),
+                "how": "python benchmarks/regression.py --update-baseline"}
+        args.baseline.write_text(json.dumps(data, indent=2) + "\n")
+        for case, v in measured.items():
+            print(f"{case}: ratio {v['ratio']:.3f} (model {v['model_ms']:.4f} ms, "
+                  f"reference {v['reference_ms']:.4f} ms)")
+        print(f"baseline written to {args.baseline}")
+        return 0
+    try:
+        baseline = json.loads(args.baseline.read_text())
+    except (OSError, ValueError) as e:
+        print(f"cannot read baseline {args.baseline}: {e}; create it with --update-baseline", file=sys.stderr)
+        return 2
+    tolerance = args.tolerance if args.tolerance is not None else float(baseline.get("tolerance", TOLERANCE))
+    failed = []
+    for case, v in measured.items():
+        base = baseline.get("cases", {}).get(case)
+        if base is None:
+            print(f"{case}: ratio {v['ratio']:.3f}, no baseline (run --update-baseline)")
+            continue
+        change = v["ratio"] / base["ratio"] - 1.0
+        verdict = "FAIL" if change > tolerance else "ok"
+        if change < -tolerance:
+            verdict = "ok (much faster than the baseline: refresh it with --update-baseline)"
+        print(f"{case}: ratio {v['ratio']:.3f} vs baseline {base['ratio']:.3f} ({change:+.0%}, tolerance "
+              f"{tolerance:.0%}; model {v['model_ms']:.4f} ms, reference {v['reference_ms']:.4f} ms, "
+              f"round spread {v['spread']:.2f}): {verdict}")
+        if change > tolerance:
+            failed.append(case)
+    print(f"latency regression check: {'FAILED for ' + ', '.join(failed) if failed else 'passed'} "
+          f"({time.perf_counter() - started:.1f} s)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,350 @@
+"""``pishgu-edge bench``: latency of a model on frames of realistic size, through the public `Predictor`.
+
+Frames
+------
+By default each frame's subject count is drawn from a Poisson distribution with the domain's mean
+subjects per frame (the paper's Tables 1 and 4, ``Domain.frame_subjects``: NGSIM 158, UCY 8, ETH 3,
+VIRAT 5), clipped to [1, the domain's maximum] (NGSIM 248). ``--subjects N`` fixes the count;
+``--data PATH`` replays the scenes of a data file instead (Social-GAN text or the US-101 CSV).
+
+Synthetic tracks are random walks at plausible speeds in the model's units and frame rate
+(pedestrians about 1.3 m/s, vehicles about 15 m/s along a road, VIRAT about 20 px/s), spread over
+a scene of plausible size, so that `Predictor`'s speed check passes and the numbers the network
+sees look like real ones.
+
+Timing
+------
+Warm-up frames first, then frames are timed one `predict` call each until ``--frames`` are done
+or ``--seconds`` have passed (whichever first; default 3 s). Reported: frame latency percentiles,
+per-sample latency (total time / total subjects), frames per second, and the raw onnxruntime
+session time of the same frames (what `Predictor`'s checks add is the difference) and the calling
+thread's CPU time per frame (with ``--threads 1``, the frame's cost without the time other processes
+held the core: compare it with wall time on a shared machine).
+``--per-sample`` also times the paper's protocol, one subject per call, on the same frames.
+"""
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from .domains import DOMAINS, Domain
+from .errors import DataError, InputError, PishguError
+
+__all__ = ["PAPER_TABLE4", "frame_sizes", "synthetic_frames", "time_frames", "add_cli", "run"]
+
+# The paper's Table 4 (Jetson Xavier NX and Nano CPUs, one subject per call): samples per frame,
+# ms per sample and FPS on each board.
+PAPER_TABLE4 = {
+    "NGSIM": {"samples_per_frame": 158, "xavier_nx_ms_per_sample": 2.69, "xavier_nx_fps": 2.35,
+              "nano_ms_per_sample": 3.50, "nano_fps": 1.81},
+    "UCY": {"samples_per_frame": 8, "xavier_nx_ms_per_sample": 1.44, "xavier_nx_fps": 86.81,
+            "nano_ms_per_sample": 2.41, "nano_fps": 51.81},
+    "ETH": {"samples_per_frame": 3, "xavier_nx_ms_per_sample": 1.75, "xavier_nx_fps": 190.48,
+            "nano_ms_per_sample": 2.06, "nano_fps": 161.81},
+    "ActEV_VIRAT": {"samples_per_frame": 5, "xavier_nx_ms_per_sample": 2.83, "xavier_nx_fps": 70.67,
+                    "nano_ms_per_sample": 3.40, "nano_fps": 58.82},
+}
+_TABLE4_ROW = {"ngsim": "NGSIM", "us101": "NGSIM", "eth": "ETH", "hotel": "ETH", "univ": "UCY", "zara1": "UCY",
+               "zara2": "UCY", "virat": "ActEV_VIRAT"}
+
+# Typical speed (units per second) and scene size (units) of synthetic subjects.
+_SPEED = {("vehicles", "m"): 15.0, ("pedestrians", "m"): 1.3, ("pedestrians", "px"): 20.0}
+_SCENE = {("vehicles", "m"): 600.0, ("pedestrians", "m"): 20.0, ("pedestrians", "px"): 1000.0}
+POOL = 64  # distinct frames generated and cycled through
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------------
+def frame_sizes(domain: Domain, count: int, rng: np.random.Generator, subjects: Optional[int] = None) -> List[int]:
+    """`count` subject counts: fixed `subjects`, else Poisson(mean) clipped to [1, max] of the domain."""
+    if subjects is not None:
+        return [int(subjects)] * count
+    mean, most = domain.frame_subjects
+    if mean < 1:
+        raise PishguError(f"domain {domain.name!r} has no subjects-per-frame statistics; pass --subjects N")
+    return np.clip(rng.poisson(mean, count), 1, max(most, 1)).astype(int).tolist()
+
+
+def synthetic_frames(domain: Domain, sizes: Sequence[int], rng: np.random.Generator) -> List[np.ndarray]:
+    """One float32 (n, t_in, 2) frame per entry of `sizes`: random walks at plausible speeds."""
+    kind = (domain.subjects, domain.units)
+    speed = _SPEED.get(kind, 1.3)
+    scene = _SCENE.get(kind, 20.0)
+    dt = 1.0 / domain.fps
+    frames = []
+    for n in sizes:
+        if domain.subjects == "vehicles":  # along a road (+y), a few lanes wide
+            start = np.stack([rng.uniform(0, 20, n), rng.uniform(0, scene, n)], -1)
+            heading = np.full(n, np.pi / 2) + rng.normal(0, 0.02, n)
+            v0 = np.clip(rng.normal(speed, 0.25 * speed, n), 0.2 * speed, None)
+        else:
+            start = rng.uniform(0, scene, (n, 2))
+            heading = rng.uniform(-np.pi, np.pi, n)
+            v0 = np.clip(rng.normal(speed, 0.3 * speed, n), 0.0, None)
+        velocity = np.stack([np.cos(heading), np.sin(heading)], -1) * v0[:, None]  # (n, 2)
+        # Velocity drifts as a random walk (5% of the speed per step).
+        drift = np.cumsum(rng.normal(0, 0.05 * speed, (n, domain.t_in, 2)), axis=1)
+        steps = (velocity[:, None, :] + drift) * dt
+        steps[:, 0] = 0.0
+        frames.append((start[:, None, :] + np.cumsum(steps, axis=1)).astype(np.float32))
+    return frames
+
+
+def data_frames(path: str, domain: Domain, limit: int = 100_000) -> List[np.ndarray]:
+    """The scenes of a data file (Social-GAN text or folder, US-101 CSV) as frames."""
+    from .datasets import load_windows
+
+    windows = load_windows(path, domain, split="all" if domain.name in ("us101", "ngsim") else "test")
+    frames = [scene.obs for _, scene in zip(range(limit), windows.scenes())]
+    if not frames:
+        raise DataError(f"{path}: no scenes with {domain.t_in} + {domain.t_out} steps to replay")
+    return frames
+
+
+# --------------------------------------------------------------------------------------------
+# Timing
+# --------------------------------------------------------------------------------------------
+def _percentiles(ms: np.ndarray) -> Dict[str, float]:
+    return {"p50": float(np.percentile(ms, 50)), "p90": float(np.percentile(ms, 90)),
+            "p99": float(np.percentile(ms, 99)), "mean": float(ms.mean()), "min": float(ms.min())}
+
+
+def time_frames(fn, frames: Sequence[np.ndarray], max_frames: Optional[int], seconds: Optional[float],
+                warmup: int = 10, progress: bool = False, desc: str = "frames") -> Dict[str, Any]:
+    """Call fn(frame) on `frames` (cycled): `warmup` untimed, then timed until `max_frames` calls or
+    `seconds` (either may be None, not both). Returns the per-call times (ms) and subject counts."""
+    for i in range(warmup):
+        fn(frames[i % len(frames)])
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=max_frames, desc=desc, unit="frame", leave=False, file=sys.stderr)
+        except ImportError:  # tqdm is optional
+            bar = None
+    times, cpu, sizes = [], [], []
+    clock, cpu_clock = time.perf_counter, time.thread_time
+    deadline = None if seconds is None else clock() + seconds
+    i = 0
+    while (max_frames is None or i < max_frames) and (deadline is None or clock() < deadline or i < 3):
+        frame = frames[i % len(frames)]
+        c0, t0 = cpu_clock(), clock()
+        fn(frame)
+        times.append(clock() - t0)
+        cpu.append(cpu_clock() - c0)
+        sizes.append(frame.shape[0])
+        i += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return {"ms": np.asarray(times) * 1e3, "cpu_ms": np.asarray(cpu) * 1e3, "subjects": np.asarray(sizes)}
+
+
+def _summary(result: Dict[str, Any]) -> Dict[str, Any]:
+    ms, subjects = result["ms"], result["subjects"]
+    total_s = float(ms.sum()) / 1e3
+    return {"frame_ms": _percentiles(ms), "per_sample_ms": float(ms.sum() / max(int(subjects.sum()), 1)),
+            "fps": float(len(ms) / total_s) if total_s > 0 else float("inf"), "frames": int(len(ms))}
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def peak_rss_mb() -> Optional[float]:
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return None
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)  # bytes on macOS, KiB elsewhere
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """Register ``bench`` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "bench", help="time a model on frames of realistic size",
+        description="Time a model through the public Predictor, one call per frame (all subjects of a frame "
+                    "at once). Frames: Poisson(domain mean) subjects clipped to [1, domain max] by default "
+                    "(NGSIM 158 / 248, UCY 8, ETH 3, VIRAT 5), --subjects N, or the scenes of --data.")
+    p.add_argument("--domain", choices=sorted(DOMAINS),
+                   help="domain to benchmark (its default model and frame statistics; default ngsim)")
+    p.add_argument("--model", help="bundled model name or path to an .onnx file (default: the domain's)")
+    p.add_argument("--subjects", type=_positive_int, metavar="N", help="fixed number of subjects per frame")
+    p.add_argument("--data", metavar="PATH", help="replay the scenes of a data file (Social-GAN text, US-101 CSV)")
+    p.add_argument("--frames", type=_positive_int, metavar="N",
+                   help="timed frames (default: as many as --seconds allow)")
+    p.add_argument("--seconds", type=_positive_float, metavar="S",
+                   help="time budget of the timed phase (default 3 s, or none when --frames is given)")
+    p.add_argument("--warmup", type=int, default=20, metavar="N", help="untimed frames first (default 20)")
+    p.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+                   help="onnxruntime intra-op threads (default 1)")
+    p.add_argument("--per-sample", action="store_true",
+                   help="also time the paper's protocol: one subject per call, on the same frames")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic frames (default 0)")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (shown on long runs if tqdm is installed)")
+    p.set_defaults(func=run)
+    return p
+
+
+def _resolve(args: argparse.Namespace):
+    from .evaluate import model_domain
+    from .predictor import Predictor
+    from .registry import default_model
+
+    model = args.model if args.model is not None else default_model(args.domain or "ngsim")
+    predictor = Predictor(model, threads=args.threads)
+    domain = model_domain(predictor.spec, args.domain)
+    return predictor, domain
+
+
+def _table4_line(domain: Domain) -> str:
+    row = _TABLE4_ROW.get(domain.name)
+    if row is None:
+        return "paper Table 4: no row for this domain"
+    r = PAPER_TABLE4[row]
+    return (f"paper Table 4, {row} (Jetson CPUs, other hardware; one subject per call, "
+            f"{r['samples_per_frame']} samples/frame): Xavier NX {r['xavier_nx_ms_per_sample']:.2f} ms/sample, "
+            f"{r['xavier_nx_fps']:.2f} FPS; Nano {r['nano_ms_per_sample']:.2f} ms/sample, {r['nano_fps']:.2f} FPS")
+
+
+def run(args: argparse.Namespace) -> int:
+    import onnxruntime as ort
+
+    if args.warmup < 0:
+        raise PishguError(f"--warmup must be >= 0, got {args.warmup}")
+    if args.data is not None and args.subjects is not None:
+        raise PishguError("--subjects and --data exclude each other (--data replays the file's scenes)")
+    if args.data is not None and not os.path.exists(args.data):
+        raise DataError(f"--data {args.data!r} does not exist")
+    predictor, domain = _resolve(args)
+    spec = predictor.spec
+    rng = np.random.default_rng(args.seed)
+    if args.data is not None:
+        frames = data_frames(args.data, domain)
+        source = {"mode": "data", "path": str(args.data)}
+    else:
+        frames = synthetic_frames(domain, frame_sizes(domain, POOL, rng, args.subjects), rng)
+        source = ({"mode": "fixed"} if args.subjects is not None else
+                  {"mode": "poisson", "mean": domain.frame_subjects[0], "clip": [1, domain.frame_subjects[1]]})
+    try:
+        predictor.predict(frames[0])
+    except InputError as e:
+        raise PishguError(f"the benchmark frames are rejected by model {spec.name!r}: {e}") from None
+    max_frames = args.frames
+    seconds = args.seconds if args.seconds is not None else (None if args.frames is not None else 3.0)
+    long_run = (seconds or 0) > 5 or (max_frames or 0) > 20_000
+    progress = long_run and not args.no_progress and sys.stderr.isatty()
+
+    batched = time_frames(predictor.predict, frames, max_frames, seconds, args.warmup, progress, "batched")
+    used = [frames[i % len(frames)] for i in range(min(len(batched["ms"]), len(frames)))]
+    session = predictor._session  # the raw onnxruntime call, for what Predictor's checks cost
+    raw = time_frames(lambda f: session.run(None, {session.get_inputs()[0].name: f}), used,
+                      len(batched["ms"]), seconds, args.warmup)
+    result = _summary(batched)
+    subjects = batched["subjects"]
+    result = {
+        "domain": domain.name, "model": spec.name, "model_path": str(predictor.path),
+        "subjects_per_frame": float(subjects.mean()), "subjects_min": int(subjects.min()),
+        "subjects_max": int(subjects.max()), "frames_source": source,
+        "frames": result["frames"], "threads": args.threads, "provider": predictor.provider,
+        "frame_ms": result["frame_ms"], "per_sample_ms": result["per_sample_ms"], "fps": result["fps"],
+        "session_frame_ms": _summary(raw)["frame_ms"],
+        # CPU time of the calling thread per frame: with one thread, what the frame costs without the
+        # time other processes held the core (a noisy shared machine inflates wall time, not this).
+        "frame_cpu_ms": _percentiles(batched["cpu_ms"]),
+        "onnxruntime": ort.__version__, "cpu": cpu_model(), "cpu_count": os.cpu_count(),
+        "python": platform.python_version(), "t_in": spec.t_in, "t_out": spec.t_out,
+    }
+    if args.per_sample:
+        count = max(3, min(len(batched["ms"]), 200))
+
+        def one_by_one(frame):
+            for i in range(frame.shape[0]):
+                predictor.predict(frame[i: i + 1])
+
+        single = _summary(time_frames(one_by_one, used or frames, count, seconds, min(args.warmup, 3),
+                                      progress, "per-sample"))
+        result["per_sample_protocol"] = {
+            "frame_ms": single["frame_ms"], "per_sample_ms": single["per_sample_ms"], "fps": single["fps"],
+            "frames": single["frames"],
+            "batched_speedup": single["frame_ms"]["mean"] / result["frame_ms"]["mean"],
+        }
+    row = _TABLE4_ROW.get(domain.name)
+    if row is not None:
+        result["paper_table4"] = dict(PAPER_TABLE4[row], row=row, hardware="Jetson Xavier NX / Nano CPU")
+    result["peak_rss_mb"] = peak_rss_mb()
+    _print(result, domain)
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        except OSError as e:
+            raise PishguError(f"--json {args.json!r} cannot be written: {e}") from None
+    return 0
+
+
+def _print(res: Dict[str, Any], domain: Domain) -> None:
+    src = res["frames_source"]
+    how = {"poisson": f"Poisson({src.get('mean')}) clipped to {src.get('clip')}", "fixed": "fixed",
+           "data": f"scenes of {src.get('path')}"}[src["mode"]]
+    fm, sm = res["frame_ms"], res["session_frame_ms"]
+    lines = [
+        f"pishgu-edge bench: model {res['model']} (domain {res['domain']}, {res['t_in']} -> {res['t_out']} steps)",
+        f"  frames: {res['frames']} timed, subjects per frame {how}: mean {res['subjects_per_frame']:.1f}, "
+        f"min {res['subjects_min']}, max {res['subjects_max']}",
+        f"  onnxruntime {res['onnxruntime']}, {res['provider']}, {res['threads']} intra-op thread(s); "
+        f"CPU {res['cpu']} ({res['cpu_count']} logical)",
+        f"  frame latency ms: p50 {fm['p50']:.3f}  p90 {fm['p90']:.3f}  p99 {fm['p99']:.3f}  mean {fm['mean']:.3f}"
+        f"  (raw session p50 {sm['p50']:.3f}; calling thread's CPU time p50 {res['frame_cpu_ms']['p50']:.3f})",
+        f"  per-sample latency {res['per_sample_ms'] * 1e3:.2f} us (frame time / subjects), {res['fps']:.1f} FPS",
+    ]
+    if "per_sample_protocol" in res:
+        ps = res["per_sample_protocol"]
+        lines.append(f"  one subject per call (paper protocol): {ps['per_sample_ms']:.4f} ms/sample, frame "
+                     f"{ps['frame_ms']['mean']:.3f} ms, {ps['fps']:.1f} FPS: batched is "
+                     f"{ps['batched_speedup']:.1f}x faster")
+    lines.append("  " + _table4_line(domain))
+    if res.get("peak_rss_mb") is not None:
+        lines.append(f"  peak RSS {res['peak_rss_mb']:.0f} MB")
+    print("\n".join(lines))
