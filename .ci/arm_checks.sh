@@ -31,7 +31,12 @@ trap 'rm -rf "$LOGS"' EXIT
 
 echo "== arm_checks: check_wheels (timeout ${WHEELS_TIMEOUT}s) in the background"
 t_w=$SECONDS
-timeout -k 10 "$WHEELS_TIMEOUT" bash jetson/check_wheels.sh >"$LOGS/wheels.log" 2>&1 &
+{
+  timeout -k 10 "$WHEELS_TIMEOUT" bash jetson/check_wheels.sh >"$LOGS/wheels.log" 2>&1
+  rc=$?
+  echo "$((SECONDS - t_w))" >"$LOGS/wheels.seconds"
+  exit "$rc"
+} &
 WPID=$!
 
 echo "== arm_checks: qemu_smoke (timeout ${SMOKE_TIMEOUT}s)"
@@ -46,7 +51,7 @@ fi
 
 wait "$WPID"
 wrc=$?
-d_w=$((SECONDS - t_w))
+d_w=$(cat "$LOGS/wheels.seconds" 2>/dev/null || echo "$((SECONDS - t_w))")
 echo "== arm_checks: check_wheels output"
 cat "$LOGS/wheels.log"
 

@@ -7,7 +7,8 @@
 #   3. unpacks a cached arm64 Debian bookworm tree (python3.11 + two venvs with PyPI's aarch64
 #      wheels), building it first with `debootstrap --foreign` + second stage under qemu when the
 #      cache is absent (5 to 25 minutes, by load; the tarball lives OUTSIDE the repo, see CACHE below);
-#   4. copies the project source in and `pip install --no-deps`es it into each venv, offline;
+#   4. copies the project source in and `pip install --no-deps`es it into each venv, offline
+#      (the routes run in parallel, one per core);
 #   5. runs `pishgu-edge info`, jetson/smoke.py (Predictor(MODEL).predict) and, in route current,
 #      a short `pishgu-edge bench --domain ngsim` (the image's default command) in each venv, with
 #      the emulated CPU set to a Cortex-A57 (Jetson Nano's core, ARMv8.0) by default, and checks
@@ -16,8 +17,9 @@
 #      unmounts binfmt_misc when it was the one that set them up, removes its work tree.
 #
 # Routes (venvs in the tree):
-#   current  numpy + onnxruntime>=1.16, newest aarch64 wheels: what Dockerfile.jetson installs.
-#   jp5      numpy==1.24.4 + onnxruntime==1.19.2: the newest releases that still ship cp38
+#   current  pyproject.toml's [project].dependencies (numpy, onnxruntime>=1.16), newest aarch64
+#            wheels: what Dockerfile.jetson installs.
+#   jp5      the same pinned to numpy==1.24.4 + onnxruntime==1.19.2: the newest releases with cp38
 #            wheels, i.e. what JetPack 5 (Ubuntu 20.04, Python 3.8) can run, here on Debian's
 #            Python 3.11: Debian has no arm64 Python 3.8 (bookworm ships 3.11 only, bullseye
 #            3.9), and no registry reachable from here ships one, so the Python 3.8 *interpreter*
@@ -38,6 +40,7 @@
 #   PISHGU_SRC            project source to install (default: this repo)
 #   PISHGU_ARM64_CACHE    cache folder (default /var/cache/pishgu-edge-arm64)
 #   PISHGU_ARM64_REBUILD  1: rebuild the cached tree even when present
+#   PISHGU_ARM64_MAX_AGE_DAYS  rebuild a cached tree older than this (default 30)
 #   PISHGU_ARM64_ROUTES   routes to run (default "current jp5")
 #   PISHGU_QEMU_CPU       emulated CPU (default cortex-a57; e.g. cortex-a76, max)
 #   PISHGU_SMOKE_MODEL    bundled model to predict with (default eth-paper)
@@ -55,10 +58,7 @@ set -Eeuo pipefail
 RECIPE=3  # bump to force a rebuild of every cached tree
 SUITE=bookworm
 INCLUDE=python3,python3-venv,ca-certificates
-declare -A ROUTE_REQS=(
-  [current]="numpy onnxruntime>=1.16"
-  [jp5]="numpy==1.24.4 onnxruntime==1.19.2"
-)
+JP5_PINS="numpy==1.24.4 onnxruntime==1.19.2"
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 REPO=$(cd "$HERE/.." && pwd)
@@ -77,7 +77,6 @@ say() { printf '[qemu_smoke %4ds] %s\n' "$((SECONDS - T0))" "$*"; }
 die() { echo "FAIL qemu_smoke: $*"; exit 1; }
 
 [[ $(id -u) == 0 ]] || die "must run as root (binfmt_misc, mounts, chroot)"
-for r in $ROUTES; do [[ -n ${ROUTE_REQS[$r]:-} ]] || die "unknown route '$r'"; done
 [[ -f $SRC/pyproject.toml ]] || die "no pyproject.toml in $SRC"
 NATIVE=0
 case $(uname -m) in
@@ -100,9 +99,13 @@ if ((${#need[@]})); then
   } || die "apt-get install ${need[*]} failed"
 fi
 
-mkdir -p "$CACHE"
-exec 9>"$CACHE/.lock"
-flock -w 1800 9 || die "another qemu_smoke run holds $CACHE/.lock"
+mkdir -p "$CACHE" /run/lock
+# One run at a time on this host, whatever its cache: binfmt_misc is host-wide. What a run set up
+# there is recorded in $OWNER (in /run: gone at reboot, like the binfmt entry itself).
+LOCK=/run/lock/pishgu-edge-arm64.lock
+OWNER=/run/pishgu-edge-arm64.binfmt-owner
+exec 9>"$LOCK"
+flock -w 1800 9 || die "another qemu_smoke run holds $LOCK"
 
 # ---------------------------------------------------------------- cleanup (trap)
 WORK=""
@@ -148,7 +151,7 @@ cleanup() {
   if [[ $BINFMT_ENABLED == 1 ]]; then echo 0 >"$BINFMT/qemu-aarch64"; fi
   if [[ $BINFMT_REGISTERED == 1 && -e $BINFMT/qemu-aarch64 ]]; then echo -1 >"$BINFMT/qemu-aarch64"; fi
   if [[ $BINFMT_MOUNTED == 1 ]]; then umount "$BINFMT"; fi
-  rm -f "$CACHE/.binfmt-owner"
+  rm -f "$OWNER"
   exit "$rc"
 }
 trap cleanup EXIT
@@ -156,14 +159,14 @@ trap 'exit 130' INT
 trap 'exit 143' TERM
 
 # A run killed hard (SIGKILL past a timeout) cannot clean up: its work tree, and a binfmt set-up
-# it recorded in .binfmt-owner, are cleaned here by the next run.
+# it recorded in $OWNER, are cleaned here by the next run.
 for d in /var/tmp/pishgu-arm64.*; do
   [[ -d $d ]] || continue
   pid=$(cat "$d/.owner" 2>/dev/null || echo 0)
   if ! kill -0 "$pid" 2>/dev/null; then say "removing stale work tree $d"; remove_tree "$d"; fi
 done
-if [[ -f $CACHE/.binfmt-owner ]]; then
-  read -r opid omounted oregistered <"$CACHE/.binfmt-owner" || true
+if [[ -f $OWNER ]]; then
+  read -r opid omounted oregistered <"$OWNER" || true
   if ! kill -0 "${opid:-0}" 2>/dev/null; then
     BINFMT_MOUNTED=${omounted:-0}
     BINFMT_REGISTERED=${oregistered:-0}
@@ -190,7 +193,7 @@ if [[ $NATIVE == 0 ]]; then
     echo 1 >"$BINFMT/qemu-aarch64"
     BINFMT_ENABLED=1
   fi
-  echo "$$ $BINFMT_MOUNTED $BINFMT_REGISTERED" >"$CACHE/.binfmt-owner"
+  echo "$$ $BINFMT_MOUNTED $BINFMT_REGISTERED" >"$OWNER"
   say "binfmt: qemu-aarch64 via $(sed -n 's/^interpreter //p' "$BINFMT/qemu-aarch64")" \
       "(mounted by us: $BINFMT_MOUNTED, registered by us: $BINFMT_REGISTERED)"
 fi
@@ -248,17 +251,22 @@ host_mirror() {
   echo "${m:-http://deb.debian.org/debian}"
 }
 
-# [build-system].requires of the project (pip's default when absent).
-build_requires() {
-  python3 - "$SRC/pyproject.toml" <<'EOF' 2>/dev/null || echo "setuptools>=40.8.0 wheel"
+# From pyproject.toml: "build" = [build-system].requires (pip's default when absent),
+# "deps" = [project].dependencies; one word per requirement, whitespace removed.
+pyproject() {
+  python3 - "$SRC/pyproject.toml" "$1" <<'EOF'
 import sys
 try:
     import tomllib
 except ImportError:
     import tomli as tomllib
 with open(sys.argv[1], "rb") as f:
-    bs = tomllib.load(f).get("build-system", {})
-print(" ".join(sorted("".join(r.split()) for r in bs.get("requires", ["setuptools>=40.8.0", "wheel"]))))
+    doc = tomllib.load(f)
+if sys.argv[2] == "build":
+    reqs = doc.get("build-system", {}).get("requires", ["setuptools>=40.8.0", "wheel"])
+else:
+    reqs = doc.get("project", {}).get("dependencies", [])
+print(" ".join(sorted("".join(r.split()) for r in reqs)))
 EOF
 }
 
@@ -300,7 +308,13 @@ host_pip_conf() {
 }
 
 # ---------------------------------------------------------------- the cached tree
-BREQ=$(build_requires)
+BREQ=$(pyproject build) || die "cannot read [build-system] of $SRC/pyproject.toml"
+DEPS=$(pyproject deps) || die "cannot read [project].dependencies of $SRC/pyproject.toml"
+[[ -n $DEPS ]] || DEPS="numpy onnxruntime>=1.16"
+# current: the project's runtime dependencies as declared, newest wheels (= the image);
+# jp5: the same, pinned to the newest releases that have cp38 wheels (JetPack 5).
+declare -A ROUTE_REQS=([current]="$DEPS" [jp5]="$DEPS $JP5_PINS")
+for r in $ROUTES; do [[ -n ${ROUTE_REQS[$r]:-} ]] || die "unknown route '$r' (known: ${!ROUTE_REQS[*]})"; done
 KEY=$( {
   echo "$RECIPE $SUITE $INCLUDE $BREQ"
   for r in $(printf '%s\n' "${!ROUTE_REQS[@]}" | sort); do echo "$r ${ROUTE_REQS[$r]}"; done
@@ -310,7 +324,7 @@ TARBALL=$CACHE/$SUITE-arm64-$KEY.tar.zst
 build_cache() {
   local tree=$1 mirror log=$CACHE/build.log r
   mirror=$(host_mirror)
-  say "building the arm64 $SUITE tree from $mirror (log: $log; about 5 minutes)"
+  say "building the arm64 $SUITE tree from $mirror (log: $log; 5 to 25 minutes)"
   : >"$log"
   debootstrap --foreign --arch=arm64 --variant=minbase --include="$INCLUDE" \
     "$SUITE" "$tree" "$mirror" >>"$log" 2>&1 || { tail -n 20 "$log"; die "debootstrap (first stage) failed"; }
@@ -347,6 +361,11 @@ mount -t tmpfs -o size=6g,mode=0755 pishgu-arm64 "$WORK" || say "no tmpfs: the t
 echo $$ >"$WORK/.owner"
 TREE=$WORK/root
 mkdir "$TREE"
+MAX_AGE=${PISHGU_ARM64_MAX_AGE_DAYS:-30}  # so that route current stays current
+if [[ -f $TARBALL && -n $(find "$TARBALL" -mtime +"$MAX_AGE") ]]; then
+  say "cached tree older than $MAX_AGE days: rebuilding"
+  PISHGU_ARM64_REBUILD=1
+fi
 if [[ ${PISHGU_ARM64_REBUILD:-0} == 1 || ! -f $TARBALL ]]; then
   build_cache "$TREE"
 else
@@ -361,13 +380,16 @@ HOSTPY=${PISHGU_HOST_PYTHON:-}
 if [[ -z $HOSTPY ]]; then
   np_v=$(sed -n 's/^numpy==//p' "$TREE/opt/venv-current/pishgu-freeze.txt")
   ort_v=$(sed -n 's/^onnxruntime==//p' "$TREE/opt/venv-current/pishgu-freeze.txt")
-  hv=$CACHE/host-venv-numpy$np_v-ort$ort_v
-  if [[ ! -x $hv/bin/python ]]; then
-    rm -rf "$hv"
-    say "host venv with numpy==$np_v onnxruntime==$ort_v (as in the tree's route current)"
+  hreqs="numpy==$np_v onnxruntime==$ort_v $DEPS"
+  hv=$CACHE/host-venv-$(echo "$hreqs" | sha256sum | cut -c1-12)
+  if [[ ! -f $hv/.complete ]]; then
+    find "$CACHE" -maxdepth 1 -name 'host-venv-*' -type d -exec rm -rf {} +
+    say "host venv: $hreqs (numpy and onnxruntime as in the tree's route current)"
+    # shellcheck disable=SC2086
     { python3 -m venv "$hv" &&
-      "$hv/bin/pip" install -q --progress-bar off "numpy==$np_v" "onnxruntime==$ort_v"; } >"$CACHE/host-venv.log" 2>&1 ||
+      "$hv/bin/pip" install -q --progress-bar off $hreqs; } >"$CACHE/host-venv.log" 2>&1 ||
       { tail -n 20 "$CACHE/host-venv.log"; rm -rf "$hv"; die "host venv install failed"; }
+    touch "$hv/.complete"
   fi
   HOSTPY=$hv/bin/python
 fi
@@ -385,49 +407,52 @@ fi
 sed 's/^/  x86: /' "$host_log"
 
 # ---------------------------------------------------------------- the project, into each venv
-say "copying $SRC into the tree"
-mkdir -p "$TREE/src/pishgu-edge"
-tar -C "$SRC" --exclude=./.git --exclude=.venv --exclude=__pycache__ --exclude='*.egg-info' \
-    --exclude=./build --exclude=./dist --exclude=./.cache --exclude=./runs --exclude=.pytest_cache \
-    --exclude=.ruff_cache --exclude=.hypothesis --exclude=.mypy_cache -cf - . |
-  tar -C "$TREE/src/pishgu-edge" -xf -
+say "copying $SRC into the tree (one copy per route: setuptools builds in the source folder)"
+for r in $ROUTES; do
+  mkdir -p "$TREE/src/$r/pishgu-edge"
+  tar -C "$SRC" --exclude=./.git --exclude=.venv --exclude=__pycache__ --exclude='*.egg-info' \
+      --exclude=./build --exclude=./dist --exclude=./.cache --exclude=./runs --exclude=.pytest_cache \
+      --exclude=.ruff_cache --exclude=.hypothesis --exclude=.mypy_cache -cf - . |
+    tar -C "$TREE/src/$r/pishgu-edge" -xf -
+done
 mount_tree "$TREE"
 export QEMU_CPU=$QEMU_CPU_RUN
 [[ $NATIVE == 1 ]] && unset QEMU_CPU
-say "emulated CPU: ${QEMU_CPU:-native} ($(in_tree "$TREE" uname -m))"
+say "emulated CPU: ${QEMU_CPU:-native} ($(in_tree "$TREE" uname -m)); routes run in parallel"
 
-FAILED=()
-for r in $ROUTES; do
-  t_r=$SECONDS
-  v=/opt/venv-$r
+# One route: install, info, predict + compare, (current) bench. Prints its report; 0 = passed.
+run_route() {
+  local r=$1 t_r=$SECONDS t=$SECONDS v=/opt/venv-$1 log=$WORK/$1.log src=/src/$1/pishgu-edge
+  lap() { LAP="$((SECONDS - t)) s"; t=$SECONDS; }
   echo "---- route $r: $(grep -iE '^(numpy|onnxruntime)==' "$TREE$v/pishgu-freeze.txt" | tr '\n' ' ')"
-  log=$WORK/$r.log
-  if ! in_tree "$TREE" "$v/bin/pip" install -q --no-deps --no-build-isolation --no-index \
-        /src/pishgu-edge >"$log" 2>&1; then
+  if ! in_tree "$TREE" "$v/bin/pip" install -q --no-deps --no-build-isolation --no-index "$src" >"$log" 2>&1; then
     sed 's/^/    /' "$log"
     echo "FAIL route $r: pip install --no-deps of the project"
-    FAILED+=("$r"); continue
+    return 1
   fi
-  # Built from the tree's copy of the source, then installed: nothing imports from /src.
-  rm -rf "$TREE/src/pishgu-edge/build"
-  echo "PASS route $r: pip install --no-deps --no-build-isolation /src/pishgu-edge"
+  rm -rf "$TREE$src/build"  # installed into the venv: nothing below imports from /src
+  lap
+  echo "PASS route $r: pip install --no-deps --no-build-isolation $src ($LAP)"
   if ! in_tree "$TREE" "$v/bin/pishgu-edge" info >"$log" 2>&1; then
     sed 's/^/    /' "$log"
     echo "FAIL route $r: pishgu-edge info"
-    FAILED+=("$r"); continue
+    return 1
   fi
-  sed 's/^/    | /' "$log"
-  echo "PASS route $r: pishgu-edge info"
+  if [[ $r == current ]]; then sed 's/^/    | /' "$log"; else head -n1 "$log" | sed 's/^/    | /'; fi
+  lap
+  echo "PASS route $r: pishgu-edge info ($LAP)"
   if ! in_tree "$TREE" "$v/bin/python" /smoke/smoke.py predict --model "$MODEL" \
         /smoke/input.npy "/smoke/out-$r.npz" >"$log" 2>&1; then
     sed 's/^/    /' "$log"
     echo "FAIL route $r: predict"
-    FAILED+=("$r"); continue
+    return 1
   fi
   sed 's/^/  /' "$log"
+  lap
+  echo "  (predict: $LAP)"
   if ! "$HOSTPY" "$HERE/smoke.py" compare "$WORK/ref-x86.npz" "$TREE/smoke/out-$r.npz" | sed 's/^/  /'; then
     echo "FAIL route $r: arm64 and x86 predictions disagree"
-    FAILED+=("$r"); continue
+    return 1
   fi
   if [[ $r == current && -n $BENCH ]]; then
     # The image's default command (bench --domain ngsim), cut to a few frames: emulated timings
@@ -436,13 +461,25 @@ for r in $ROUTES; do
     if ! in_tree "$TREE" "$v/bin/pishgu-edge" bench --domain ngsim $BENCH >"$log" 2>&1; then
       sed 's/^/    /' "$log"
       echo "FAIL route $r: pishgu-edge bench --domain ngsim $BENCH"
-      FAILED+=("$r"); continue
+      return 1
     fi
     echo "    (emulated CPU: the bench's timings below say nothing about a Jetson)"
     sed 's/^/    | /' "$log"
-    echo "PASS route $r: pishgu-edge bench --domain ngsim $BENCH"
+    lap
+    echo "PASS route $r: pishgu-edge bench --domain ngsim $BENCH ($LAP)"
   fi
   echo "PASS route $r ($((SECONDS - t_r)) s)"
+}
+
+declare -A PIDS=()
+for r in $ROUTES; do
+  run_route "$r" >"$WORK/$r.out" 2>&1 &
+  PIDS[$r]=$!
+done
+FAILED=()
+for r in $ROUTES; do
+  wait "${PIDS[$r]}" || FAILED+=("$r")
+  cat "$WORK/$r.out"
 done
 
 echo "NOTE Python 3.8 interpreter not emulated: no arm64 Python 3.8 from Debian or the" \

@@ -20,6 +20,7 @@ import numpy as np
 
 T_IN, T_OUT = 8, 12
 BATCHES = (1, 6)  # a lone pedestrian, and a small crowd (the graph has edges)
+N_MAX = max(BATCHES)
 DEFAULT_MODEL = "eth-paper"
 
 
@@ -28,7 +29,7 @@ def _fail(msg):
     sys.exit(1)
 
 
-def make_input(n=max(BATCHES)):
+def make_input(n=N_MAX):
     """Walkers in metres, 0.4 s apart: straight, curving and slowing paths, all closed-form."""
     t = np.arange(T_IN, dtype=np.float64) * 0.4
     out = np.empty((n, T_IN, 2), dtype=np.float64)
