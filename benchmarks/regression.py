@@ -4,8 +4,9 @@
     python benchmarks/regression.py --update-baseline  # refresh the baseline (commit the JSON)
 
 A raw time means nothing across machines, so each case measures a ratio: the model's frame time
-divided by the time of a fixed onnxruntime reference graph (a 158 x 256 x 256 Gemm + Sigmoid + Mul
-+ ReduceMax chain, the model's mix of products and elementwise passes) timed in the same process,
+divided by the time of a fixed onnxruntime reference graph timed in the same process (for the big
+frame a 158 x 256 x 256 Gemm + Sigmoid + Mul + ReduceMax chain, the model's mix of products and
+elementwise passes; for the small frame 60 tiny nodes, where per-call and per-node overheads rule),
 one intra-op thread each, in CPU time of the calling thread (immune to preemption by other
 processes, which wall time on a shared machine is not). Model and reference alternate in short
 bursts (interleaved rounds) so that machine noise hits both; the figure is the median over rounds
@@ -36,35 +37,54 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 BASELINE = ROOT / "benchmarks" / "latency_baseline.json"
-CASES = {"ngsim-paper@158": ("ngsim-paper", 158), "eth-paper@3": ("eth-paper", 3)}
+CASES = {"ngsim-paper@158": ("ngsim-paper", 158, "gemm"), "eth-paper@3": ("eth-paper", 3, "tiny")}
 TOLERANCE = 0.30
 
 
-def reference_session():
-    """A fixed onnxruntime graph of about the model's size and mix, one thread."""
+def _session(nodes, inits, width):
     import onnxruntime as ort
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
-    rng = np.random.default_rng(0)
-    inits = [numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w1"),
-             numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w2"),
-             numpy_helper.from_array(np.zeros(256, np.float32), "b"),
-             numpy_helper.from_array(np.array([1], np.int64), "axis")]
-    nodes = [helper.make_node("Gemm", ["x", "w1", "b"], ["h"]),
-             helper.make_node("LeakyRelu", ["h"], ["a"], alpha=0.01),
-             helper.make_node("Gemm", ["a", "w2", "b"], ["g"]),
-             helper.make_node("Sigmoid", ["g"], ["s"]),
-             helper.make_node("Mul", ["a", "s"], ["m"]),
-             helper.make_node("ReduceMax", ["m", "axis"], ["y"], keepdims=1)]
-    graph = helper.make_graph(nodes, "reference", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, 256])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    graph = helper.make_graph(nodes, "reference",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, width])],
+                              [helper.make_tensor_value_info(nodes[-1].output[0], TensorProto.FLOAT, None)], inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     proto.ir_version = 8
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
-    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
-    x = rng.normal(size=(158, 256)).astype(np.float32)
+    return ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def reference_session(kind: str = "gemm"):
+    """A fixed onnxruntime graph, one thread. "gemm": about the 158-subject model's size and mix
+    (two 158 x 256 x 256 products and elementwise passes); "tiny": 60 small nodes on a 3 x 64 input,
+    like a frame of a few subjects, where per-call and per-node overheads dominate."""
+    from onnx import helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    if kind == "gemm":
+        inits = [numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w1"),
+                 numpy_helper.from_array((rng.normal(0, 0.06, (256, 256))).astype(np.float32), "w2"),
+                 numpy_helper.from_array(np.zeros(256, np.float32), "b"),
+                 numpy_helper.from_array(np.array([1], np.int64), "axis")]
+        nodes = [helper.make_node("Gemm", ["x", "w1", "b"], ["h"]),
+                 helper.make_node("LeakyRelu", ["h"], ["a"], alpha=0.01),
+                 helper.make_node("Gemm", ["a", "w2", "b"], ["g"]),
+                 helper.make_node("Sigmoid", ["g"], ["s"]),
+                 helper.make_node("Mul", ["a", "s"], ["m"]),
+                 helper.make_node("ReduceMax", ["m", "axis"], ["y"], keepdims=1)]
+        x, width = rng.normal(size=(158, 256)).astype(np.float32), 256
+    else:
+        inits = [numpy_helper.from_array((rng.normal(0, 0.1, (64, 64))).astype(np.float32), "w")]
+        nodes, cur = [], "x"
+        for i in range(20):  # 60 nodes: MatMul, Sigmoid, Mul
+            nodes += [helper.make_node("MatMul", [cur, "w"], [f"p{i}"]),
+                      helper.make_node("Sigmoid", [f"p{i}"], [f"s{i}"]),
+                      helper.make_node("Mul", [cur, f"s{i}"], [f"m{i}"])]
+            cur = f"m{i}"
+        x, width = rng.normal(size=(3, 64)).astype(np.float32), 64
+    session = _session(nodes, inits, width)
     return lambda: session.run(None, {"x": x})
 
 
@@ -85,9 +105,10 @@ def measure(model_override=None, slowdown: int = 1, rounds: int = 15, calls: int
     from pishgu_edge.bench import synthetic_frames
     from pishgu_edge.evaluate import model_domain
 
-    reference = reference_session()
+    references = {kind: reference_session(kind) for kind in {c[2] for c in CASES.values()}}
     out = {}
-    for case, (model, subjects) in CASES.items():
+    for case, (model, subjects, kind) in CASES.items():
+        reference = references[kind]
         predictor = Predictor(model_override or model, threads=1)
         frame = synthetic_frames(model_domain(predictor.spec), [subjects], np.random.default_rng(0))[0]
 

@@ -27,11 +27,10 @@ class _Graph:
     """Collects nodes and constant initializers with unique names."""
 
     def __init__(self):
-        self.nodes, self.inits, self.count = [], [], 0
+        self.nodes, self.inits, self.count, self.cache = [], [], 0, {}
 
     def const(self, array, name="c"):
-        self.count += 1
-        name = f"{name}_{self.count}"
+        """An initializer holding `array` (each distinct constant stored once)."""
         array = np.asarray(array)
         if array.dtype.kind in "iu":
             array = array.astype(np.int64)
@@ -40,8 +39,12 @@ class _Graph:
             # and a CPU multiplying by subnormals runs ~50x slower for no change in the result.
             array = array.astype(np.float32)
             array[np.abs(array) < np.finfo(np.float32).tiny] = 0.0
-        self.inits.append(numpy_helper.from_array(array, name))
-        return name
+        key = (array.dtype.str, array.shape, array.tobytes())
+        if key not in self.cache:
+            self.count += 1
+            self.cache[key] = f"{name}_{self.count}"
+            self.inits.append(numpy_helper.from_array(array, self.cache[key]))
+        return self.cache[key]
 
     def op(self, op_type, *inputs, name=None, **attrs):
         self.count += 1

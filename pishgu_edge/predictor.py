@@ -69,6 +69,10 @@ class Predictor:
         _check_signature(self._session, self.spec, where)
         kind = "pedestrians" if self.spec.domain in _PEDESTRIAN_DOMAINS else "vehicles"
         self.max_speed = MAX_SPEED.get((kind, self.spec.units), float("inf")) if max_speed is None else max_speed
+        if not self.max_speed > 0:
+            raise ModelError(f"max_speed must be > 0 ({self.spec.units}/s), got {max_speed!r}")
+        # The check compares squared travel over the window with this bound.
+        self._max_travel_sq = (self.max_speed * (self.spec.t_in - 1) / self.spec.fps) ** 2
 
     @property
     def provider(self) -> str:
@@ -94,20 +98,22 @@ class Predictor:
                              f"the last {t_in} positions at {self.spec.fps:g} Hz, oldest first")
         with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf, caught below
             out = np.ascontiguousarray(array, dtype=np.float32)  # the caller's array is never changed
-        finite = np.isfinite(out).all(axis=(1, 2))
-        if not finite.all():
-            bad = np.flatnonzero(~finite)
+        if not np.isfinite(out).all():  # one pass; the details only on failure
+            bad = np.flatnonzero(~np.isfinite(out).all(axis=(1, 2)))
             raise InputError(f"{what} holds NaN/inf (or values beyond float32)"
                              + ("" if single else f" for subject(s) at index {bad[:10].tolist()}"
                                 + ("..." if len(bad) > 10 else "")))
         return out
 
     def _check_speed(self, frame: np.ndarray) -> None:
-        if not frame.shape[0] or not np.isfinite(self.max_speed):
+        n = frame.shape[0]
+        if not n or self._max_travel_sq == np.inf:
             return
-        steps = self.spec.t_in - 1
-        speed = float(np.median(np.linalg.norm(frame[:, -1] - frame[:, 0], axis=-1))) * self.spec.fps / steps
-        if speed > self.max_speed:
+        travel = frame[:, -1] - frame[:, 0]
+        travel_sq = travel[:, 0] * travel[:, 0] + travel[:, 1] * travel[:, 1]
+        median_sq = float(np.partition(travel_sq, n // 2)[n // 2]) if n > 1 else float(travel_sq[0])
+        if median_sq > self._max_travel_sq:  # squared distances: no sqrt on the hot path
+            speed = median_sq ** 0.5 * self.spec.fps / (self.spec.t_in - 1)
             raise InputError(f"median speed {speed:.3g} {self.spec.units}/s exceeds {self.max_speed:g}: model "
                              f"{self.spec.name!r} expects {self.spec.units} at {self.spec.fps:g} Hz (wrong units or "
                              "frame rate?); pass max_speed=float('inf') to Predictor to skip this check")
