@@ -34,6 +34,8 @@ def main() -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     train.add_cli(sub)
     rows = {}
+    if (base / "summary.json").exists():  # keep splits run earlier under this name
+        rows = json.loads((base / "summary.json").read_text()).get("splits", {})
     for split in a.splits.split(","):
         t0 = time.time()
         dom = ["--domain", "us101"] if split == "us101" else ["--domain", "eth_ucy", "--split", split]
@@ -50,10 +52,12 @@ def main() -> int:
         rows[split] = {k: r[k] for k in ("best_epoch", "train_seconds", "val", "test", "cv_val", "cv_test")}
         rows[split]["wall_seconds"] = round(time.time() - t0, 1)
         json.dump({"name": a.name, "args": extra, "splits": rows}, open(base / "summary.json", "w"), indent=2)
+    rows = {k: rows[k] for k in sorted(rows, key=lambda k: (SPLITS + ("us101",)).index(k))}
     eth = [s for s in rows if s in SPLITS]
     if eth:
         avg = {f"{p}_{m}": sum(rows[s][p][m] for s in eth) / len(eth) for p in ("val", "test") for m in ("ade", "fde")}
-        json.dump({"name": a.name, "args": extra, "splits": rows, "avg": avg}, open(base / "summary.json", "w"), indent=2)
+        summary = {"name": a.name, "args": extra, "splits": rows, "avg": avg}
+        json.dump(summary, open(base / "summary.json", "w"), indent=2)
         print(a.name, json.dumps(avg))
     return 0
 

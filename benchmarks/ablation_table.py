@@ -18,7 +18,8 @@ def main() -> int:
         for k in SPLITS:
             if k in sp:
                 r = sp[k]
-                cells.append(f"{r['val']['ade']:.4f} / {r['test']['ade']:.3f}/{r['test']['fde']:.3f} (ep {r['best_epoch']})")
+                cells.append(f"{r['val']['ade']:.4f} / {r['test']['ade']:.3f}/{r['test']['fde']:.3f} "
+                             f"(ep {r['best_epoch']})")
             else:
                 cells.append("-")
         done = [k for k in SPLITS if k in sp]
@@ -33,7 +34,8 @@ def main() -> int:
         extra = ""
         if "us101" in sp:
             r = sp["us101"]
-            extra = f" us101 val {r['val']['ade']:.4f}/{r['val']['fde']:.4f} test {r['test']['ade']:.4f}/{r['test']['fde']:.4f}"
+            extra = (f" us101 val {r['val']['ade']:.4f}/{r['val']['fde']:.4f}"
+                     f" test {r['test']['ade']:.4f}/{r['test']['fde']:.4f}")
         rows.append(f"| {s['name']} | `{' '.join(s['args'])}` | " + " | ".join(cells) + f" | {avg} |{extra}")
     print("| recipe | options | " + " | ".join(SPLITS) + " | avg val ADE/FDE, test ADE/FDE |")
     print("|---" * (len(SPLITS) + 3) + "|")

@@ -21,7 +21,7 @@ import math
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -34,7 +34,7 @@ from pishgu_edge.datasets import Windows, sgan_windows, us101_windows
 from pishgu_edge.domains import ETH_UCY_SPLITS, Domain, get_domain
 from pishgu_edge.metrics import ade, constant_velocity, fde, rmse_at
 
-from .data import Augment, SceneBatcher, full_batch
+from .data import Augment, SceneBatcher
 from .model import FRAMES, Pishgu, PishguConfig, conv_rows, count_parameters, step_displacements
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,6 +43,9 @@ US101_CSV = "ngsim_us101_commonroad/us101_scenarios.csv"
 LOSSES = ("l2", "l2sum", "mse", "smoothl1")
 SCHEDULES = ("none", "cosine", "onecycle", "step")
 MAX_PARAMETERS = 150_000
+# Per-domain defaults of the CLI (the shipped recipe): US-101 has ~10x fewer scenes per epoch.
+DOMAIN_DEFAULTS = {"eth_ucy": {"epochs": 60, "batch_scenes": 64},
+                   "us101": {"epochs": 100, "batch_scenes": 8}}
 
 
 # --------------------------------------------------------------------------------------------
@@ -51,7 +54,7 @@ MAX_PARAMETERS = 150_000
 @dataclass
 class TrainOptions:
     epochs: int = 60
-    lr: float = 1e-3
+    lr: float = 3e-3
     batch_scenes: int = 64
     seed: int = 0
     frame: str = "heading"
@@ -484,9 +487,9 @@ def add_cli(sub) -> argparse.ArgumentParser:
     p.add_argument("--split", choices=list(ETH_UCY_SPLITS), help="ETH/UCY leave-one-out split")
     p.add_argument("--data-root", default=str(DEFAULT_DATA), help="folder holding eth_ucy/ and "
                    "ngsim_us101_commonroad/ (default ../shared/data)")
-    p.add_argument("--epochs", type=int, default=_D.epochs)
+    p.add_argument("--epochs", type=int, help="default 60 (eth_ucy) / 100 (us101)")
     p.add_argument("--lr", type=float, default=_D.lr)
-    p.add_argument("--batch-scenes", type=int, default=_D.batch_scenes, help="scenes per step")
+    p.add_argument("--batch-scenes", type=int, help="scenes per step, default 64 (eth_ucy) / 8 (us101)")
     p.add_argument("--seed", type=int, default=_D.seed)
     p.add_argument("--frame", choices=list(FRAMES), default=_D.frame)
     p.add_argument("--cv-residual", type=_bool, default=_D.cv_residual, metavar="BOOL")
@@ -518,7 +521,11 @@ def add_cli(sub) -> argparse.ArgumentParser:
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
-    return TrainOptions(**{f.name: getattr(args, f.name) for f in fields(TrainOptions)})
+    values = {f.name: getattr(args, f.name) for f in fields(TrainOptions)}
+    for k, v in DOMAIN_DEFAULTS.get(args.domain, {}).items():
+        if values.get(k) is None:
+            values[k] = v
+    return TrainOptions(**values)
 
 
 def command_of(args: argparse.Namespace) -> str:

@@ -7,8 +7,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pishgu_edge.datasets import (
-    US101_TEST, US101_VAL, TrackRows, Windows, concat_windows, default_domain, detect_kind,
-    load_windows, read_mot, read_sgan, read_us101, sgan_windows, us101_split_of, us101_windows,
+    US101_TEST,
+    US101_VAL,
+    TrackRows,
+    Windows,
+    concat_windows,
+    default_domain,
+    detect_kind,
+    load_windows,
+    read_mot,
+    read_sgan,
+    read_us101,
+    sgan_windows,
+    us101_split_of,
+    us101_windows,
     windows_from_rows,
 )
 from pishgu_edge.errors import DataError

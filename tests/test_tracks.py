@@ -266,7 +266,8 @@ def test_random_valid_and_invalid_updates(data):
     rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
     stream = make(max_tracks=6, min_history=data.draw(st.integers(1, T_IN)),
                   pad=data.draw(st.sampled_from(["velocity", "repeat"])),
-                  max_gap=data.draw(st.sampled_from([0.3, 0.8, 2.0])), timeout=data.draw(st.sampled_from([0.5, 1.5, 5.0])))
+                  max_gap=data.draw(st.sampled_from([0.3, 0.8, 2.0])),
+                  timeout=data.draw(st.sampled_from([0.5, 1.5, 5.0])))
     t = 0.0
     stream.update(t, {})  # "back" and "repeat" need a previous timestamp
     ids_pool = [0, 1, 2, "a", ("t", 3), None, 7.5, frozenset([1]), b"x", 10 ** 30]

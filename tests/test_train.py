@@ -17,7 +17,7 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from export import train  # noqa: E402
-from export.data import Augment, Batch, SceneBatcher, full_batch  # noqa: E402
+from export.data import Augment, SceneBatcher, full_batch  # noqa: E402
 from export.model import Pishgu, PishguConfig  # noqa: E402
 from pishgu_edge.card import ModelSpec  # noqa: E402
 from pishgu_edge.datasets import Windows  # noqa: E402
