@@ -33,6 +33,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from .cli import positive_float, positive_int
 from .domains import DOMAINS, Domain
 from .errors import DataError, InputError, PishguError
 
@@ -179,26 +180,6 @@ def peak_rss_mb() -> Optional[float]:
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
-
-
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register ``bench`` on an argparse subparsers object."""
     p = subparsers.add_parser(
@@ -209,14 +190,14 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--domain", choices=sorted(DOMAINS),
                    help="domain to benchmark (its default model and frame statistics; default ngsim)")
     p.add_argument("--model", help="bundled model name or path to an .onnx file (default: the domain's)")
-    p.add_argument("--subjects", type=_positive_int, metavar="N", help="fixed number of subjects per frame")
+    p.add_argument("--subjects", type=positive_int, metavar="N", help="fixed number of subjects per frame")
     p.add_argument("--data", metavar="PATH", help="replay the scenes of a data file (Social-GAN text, US-101 CSV)")
-    p.add_argument("--frames", type=_positive_int, metavar="N",
+    p.add_argument("--frames", type=positive_int, metavar="N",
                    help="timed frames (default: as many as --seconds allow)")
-    p.add_argument("--seconds", type=_positive_float, metavar="S",
+    p.add_argument("--seconds", type=positive_float, metavar="S",
                    help="time budget of the timed phase (default 3 s, or none when --frames is given)")
     p.add_argument("--warmup", type=int, default=20, metavar="N", help="untimed frames first (default 20)")
-    p.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+    p.add_argument("--threads", type=positive_int, default=1, metavar="N",
                    help="onnxruntime intra-op threads (default 1)")
     p.add_argument("--per-sample", action="store_true",
                    help="also time the paper's protocol: one subject per call, on the same frames")

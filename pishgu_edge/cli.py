@@ -1,11 +1,34 @@
 """The `pishgu-edge` command: info | predict | eval | bench."""
 import argparse
 import json
+import math
 import sys
 from typing import List, Optional
 
 from . import __version__
 from .errors import PishguError
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -50,15 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _command_modules():
-    from . import evaluate
+    # Imported here, not at the top: they import this module's argument types.
+    from . import bench, evaluate, predict_cli
 
-    modules = [evaluate]
-    for name in ("bench", "predict_cli"):  # present once their issues land
-        try:
-            modules.append(__import__(f"{__package__}.{name}", fromlist=["add_cli"]))
-        except ImportError:
-            pass
-    return modules
+    return [predict_cli, evaluate, bench]
 
 
 def main(argv: Optional[List[str]] = None) -> int:

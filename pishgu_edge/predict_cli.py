@@ -51,6 +51,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
+from .cli import positive_float, positive_int
 from .datasets import TrackRows, read_mot, read_sgan
 from .errors import DataError, InputError, PishguError
 
@@ -328,28 +329,8 @@ def plot_predictions(rows: TrackRows, time_map: TimeMap, emissions: Sequence[Emi
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
 def _frame_step(text: str) -> Union[int, str]:
-    return "auto" if text == "auto" else _positive_int(text)
+    return "auto" if text == "auto" else positive_int(text)
 
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
@@ -367,14 +348,14 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="CSV to write ('-' for stdout)")
     p.add_argument("--format", choices=FORMATS, default="auto",
                    help="input format (default auto: picked from the first line)")
-    p.add_argument("--fps-in", type=_positive_float, default=None,
+    p.add_argument("--fps-in", type=positive_float, default=None,
                    help="input frames per second (default: mot 30, sgan 2.5)")
     p.add_argument("--frame-step", type=_frame_step, default=None,
                    help="frame-id increment per input frame, or 'auto' (most common difference between "
                         "consecutive frame ids) (default: mot 1, sgan auto = 10 for ETH/UCY)")
     p.add_argument("--anchor", choices=("bottom", "center"), default="bottom",
                    help="MOT box point tracked: bottom centre (ground contact, default) or centre")
-    p.add_argument("--scale", type=_positive_float, default=1.0,
+    p.add_argument("--scale", type=positive_float, default=1.0,
                    help="multiply input coordinates by this to get the model's units (e.g. metres per pixel); "
                         "predictions are written back in the input's units (default 1)")
     p.add_argument("--start", type=float, default=None, metavar="SECONDS",
@@ -384,18 +365,18 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--emit", choices=("step", "frame"), default="step",
                    help="write each model step's prediction once (step) or the current prediction at every "
                         "input frame (frame) (default step)")
-    p.add_argument("--every", type=_positive_int, default=1, metavar="K",
+    p.add_argument("--every", type=positive_int, default=1, metavar="K",
                    help="write only every K-th model step (--emit step) or input frame (--emit frame), counted "
                         "from the first (default 1)")
-    p.add_argument("--min-history", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--min-history", type=positive_int, default=None, metavar="N",
                    help="samples a track needs before it is predicted, 1..T_in (default T_in: a full window)")
     p.add_argument("--pad", choices=("velocity", "repeat"), default="velocity",
                    help="how windows shorter than T_in are completed, with --min-history (default velocity: "
                         "constant-velocity back-extrapolation)")
-    p.add_argument("--max-gap", type=_positive_float, default=None, metavar="SECONDS",
+    p.add_argument("--max-gap", type=positive_float, default=None, metavar="SECONDS",
                    help="longest gap in a track that is interpolated; longer restarts it (default 3 model steps)")
     p.add_argument("--plot", metavar="OUT.png", help="draw tracks and predictions (needs matplotlib)")
-    p.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+    p.add_argument("--threads", type=positive_int, default=1, metavar="N",
                    help="onnxruntime intra-op threads (default 1)")
     p.set_defaults(func=run)
     return p

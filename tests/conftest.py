@@ -11,3 +11,18 @@ def shared() -> Path:
     if not (SHARED / "README.md").is_file():
         pytest.skip(f"../shared not found at {SHARED}: shared data and checkpoints unavailable")
     return SHARED
+
+
+@pytest.fixture
+def no_matplotlib(monkeypatch):
+    """Make `import matplotlib` fail, as on a runtime-only install."""
+    import builtins
+
+    real = builtins.__import__
+
+    def fake(name, *args, **kwargs):
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ImportError(name)
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake)

@@ -112,17 +112,7 @@ def test_cli_errors(argv, match, capsys):
     assert match in capsys.readouterr().err
 
 
-def test_cli_plot_without_matplotlib(tmp_path, monkeypatch, capsys):
-    import builtins
-
-    real = builtins.__import__
-
-    def fake(name, *a, **k):
-        if name == "matplotlib" or name.startswith("matplotlib."):
-            raise ImportError(name)
-        return real(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", fake)
+def test_cli_plot_without_matplotlib(tmp_path, no_matplotlib, capsys):
     args = _parser().parse_args(["eval", "--baseline", "cv", "--data", str(_toy_sgan(tmp_path)),
                                  "--plot", str(tmp_path / "p.png")])
     assert run(args) == 2

@@ -275,17 +275,7 @@ def test_bad_options_exit_2(tmp_path, argv, capsys):
     assert "error:" in capsys.readouterr().err
 
 
-def test_plot_without_matplotlib(tmp_path, monkeypatch, capsys):
-    import builtins
-
-    real = builtins.__import__
-
-    def fake(name, *a, **k):
-        if name == "matplotlib" or name.startswith("matplotlib."):
-            raise ImportError(name)
-        return real(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", fake)
+def test_plot_without_matplotlib(tmp_path, no_matplotlib, capsys):
     src = _write_sgan(tmp_path / "toy.txt", _sgan_tracks())
     assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv"),
                  "--plot", str(tmp_path / "p.png")]) == 2
