@@ -5,6 +5,8 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pishgu_edge import InputError, ModelError, PishguError, Predictor, list_models
 from pishgu_edge.registry import bundled_models, default_model
@@ -180,3 +182,21 @@ def test_concurrent_predict_calls_are_safe(zara):
     for t in threads:
         t.join()
     assert not errors
+
+
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(1, 20), seed=st.integers(0, 2**16), model=st.sampled_from(["zara1-paper", "zara1", "ngsim-paper"]))
+def test_permuting_subjects_permutes_predictions_through_the_runtime(n, seed, model):
+    predictor = _predictor(model)
+    x = _walk(n, predictor.spec.t_in, seed=seed)
+    perm = np.random.default_rng(seed).permutation(n)
+    assert np.allclose(predictor.predict(x)[perm], predictor.predict(x[perm]), atol=1e-4, rtol=1e-5)
+
+
+_PREDICTORS = {}
+
+
+def _predictor(name):
+    if name not in _PREDICTORS:
+        _PREDICTORS[name] = Predictor(name if name in bundled_models() else "zara1-paper")
+    return _PREDICTORS[name]
