@@ -8,6 +8,12 @@ No torch_geometric: the graph is fully connected within a frame, so a subject's 
 `sum over its frame - itself`, O(n). Batches of many frames carry a frame index (segment sums),
 so one frame never sees another.
 
+Optional (`PishguConfig.interaction` > 0, heading frame only, off by default): a neighbour term
+added to the GIN output, a distance-weighted sum of features of each same-frame neighbour's last
+position and step relative to the subject, in the subject's heading frame (pair lists in torch,
+dense n x n in the ONNX graph). The GIN alone only sums neighbours' own-frame features, so it
+never sees where a neighbour is.
+
 `PishguConfig.paper()` is faithful to the authors' release (absolute coordinates into fc, step
 displacements with a zero first step, leaky ReLU on the final output); the other options are the
 project's own variant (see `PishguConfig.edge()`).
@@ -35,12 +41,22 @@ class PishguConfig:
     # Leaky ReLU on the network's final output (the authors' release has it; it limits backward steps).
     output_activation: bool = True
     negative_slope: float = 0.01
+    # Neighbour interaction (0 = off, the paper's network): hidden width H of a term added to the
+    # GIN output, extra_i = MLP2(sum_{j != i, same frame} exp(-d_ij / range) phi(r_ij)), with r_ij
+    # j's last position and last step relative to i's, in i's heading frame (positions / range).
+    interaction: int = 0
+    interaction_range: float = 10.0
+    interaction_step_scale: float = 1.0  # the relative last step enters phi times this
 
     def __post_init__(self):
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         if self.t_in < 4:
             raise ValueError(f"t_in must be >= 4 for three stride-2 convolutions, got {self.t_in}")
+        if self.interaction < 0 or not self.interaction_range > 0 or not self.interaction_step_scale > 0:
+            raise ValueError("interaction must be >= 0, interaction_range and interaction_step_scale > 0")
+        if self.interaction and self.frame != "heading":
+            raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
 
     @classmethod
     def paper(cls, t_in: int = 8, t_out: int = 12) -> "PishguConfig":
@@ -137,6 +153,25 @@ def step_displacements(p):
     return torch.cat([torch.zeros_like(p[:, :1]), p[:, 1:] - p[:, :-1]], 1)
 
 
+INTERACTION_TINY = 1e-6  # m^2 under the square root of a distance (finite gradient at d = 0)
+
+
+def frame_pairs(n: int, frame_index=None, n_frames: int | None = None):
+    """(i, j) index pairs of distinct subjects in the same frame (all distinct pairs without an index)."""
+    if frame_index is None:
+        frame_index = torch.zeros(n, dtype=torch.long)
+        n_frames = 1
+    order = torch.argsort(frame_index, stable=True)
+    counts = torch.bincount(frame_index, minlength=n_frames)
+    starts = torch.cumsum(counts, 0) - counts  # first sorted slot of each frame
+    rep = counts[frame_index[order]]  # partners (self included) of each sorted subject
+    i = torch.repeat_interleave(order, rep)
+    first = torch.repeat_interleave(torch.cumsum(rep, 0) - rep, rep)
+    j = order[torch.repeat_interleave(starts[frame_index[order]], rep) + torch.arange(int(rep.sum())) - first]
+    keep = i != j
+    return i[keep], j[keep]
+
+
 def heading_axes(positions, tiny: float = 1e-6):
     """Unit vector of each subject's last step (+x where it stood still) and its left normal."""
     v = positions[:, -1] - positions[:, -2]
@@ -159,6 +194,11 @@ class Pishgu(nn.Module):
         self.conv2Dc = nn.Conv2d(128, 256, (2, 1), stride=2)
         self.cbam3 = CBAM(256)
         self.conv2Dd = nn.Conv2d(256, 2 * c.t_out, 1)
+        if c.interaction:
+            h = c.interaction
+            self.inter_phi = nn.Linear(4, h)
+            self.inter_mid = nn.Linear(h, h)
+            self.inter_out = nn.Linear(h, 2 * t)
         if conv_rows(t)[2] != 1:
             raise ValueError(f"t_in={t} leaves {conv_rows(t)[2]} rows after the convolutions; expected 1")
 
@@ -184,11 +224,39 @@ class Pishgu(nn.Module):
             offsets = offsets[..., :1] * u[:, None] + offsets[..., 1:] * left[:, None]
         return last + offsets
 
-    def steps(self, x, disp, frame_index=None, n_frames=None):
-        """The network proper: frame coordinates and steps (n, T_in, 2) -> future steps (n, T_out, 2)."""
+    def interaction_term(self, positions, frame_index=None, n_frames=None):
+        """(n, 2 T_in) added to the GIN output, or None when the config has no interaction.
+
+        sum over distinct same-frame pairs (pair lists, so many frames batch cheaply); the ONNX
+        graph computes the same sum densely over one frame.
+        """
+        c = self.config
+        if not c.interaction:
+            return None
+        n, slope, r = positions.shape[0], c.negative_slope, c.interaction_range
+        u, left = heading_axes(positions)
+        step = (positions[:, -1] - positions[:, -2]) * c.interaction_step_scale
+        pv = torch.cat([positions[:, -1] / r, step], 1)  # (n, 4)
+        i, j = frame_pairs(n, frame_index, n_frames)
+        d = (pv[j] - pv[i]).reshape(-1, 2, 2)  # (pairs, [position, step], xy) in world axes
+        ui, li = u[i][:, None], left[i][:, None]
+        local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, 4)
+        w = torch.exp(-torch.sqrt(d[:, 0].square().sum(-1) * (r * r) + INTERACTION_TINY) / r)
+        phi = F.leaky_relu(self.inter_phi(local), slope) * w[:, None]
+        agg = phi.new_zeros(n, phi.shape[1]).index_add_(0, i, phi)
+        return self.inter_out(F.leaky_relu(self.inter_mid(agg), slope))
+
+    def steps(self, x, disp, frame_index=None, n_frames=None, extra=None):
+        """The network proper: frame coordinates and steps (n, T_in, 2) -> future steps (n, T_out, 2).
+
+        extra (n, 2 T_in), the interaction term, is added to the GIN output before its activation.
+        """
         c, n, slope = self.config, x.shape[0], self.config.negative_slope
         f = F.leaky_relu(self.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), slope)
-        g = F.leaky_relu(self.conv1(f, frame_index, n_frames), slope).reshape(n, c.t_in, 2)
+        g = self.conv1(f, frame_index, n_frames)
+        if extra is not None:
+            g = g + extra
+        g = F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
         m = torch.stack([disp, g], 1)  # (n, 2, T_in, 2): channel 0 displacements, channel 1 GIN
         m = self.cbam1(F.leaky_relu(self.conv2Da(m), slope))
         m = self.cbam2(F.leaky_relu(self.conv2Db(m), slope))
@@ -205,7 +273,8 @@ class Pishgu(nn.Module):
         """
         x, undo = self.to_frame(positions)
         disp = step_displacements(x)
-        steps = self.steps(x, disp, frame_index, n_frames)
+        extra = self.interaction_term(positions, frame_index, n_frames)
+        steps = self.steps(x, disp, frame_index, n_frames, extra)
         if self.config.cv_residual:
             steps = steps + disp[:, -1:]
         return self.from_frame(steps.cumsum(1), undo, positions)

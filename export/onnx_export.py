@@ -140,6 +140,58 @@ def _conv_pairs(g: _Graph, x: str, conv: torch.nn.Conv2d, leaky: float) -> str:
     return g.gemm(g.reshape(x, [-1, 2 * c_in]), weight, _np(conv.bias), act="LeakyRelu", alpha=leaky)
 
 
+def _interaction(g: _Graph, model: Pishgu, x_flat: str, axes: str, patch_extra: np.ndarray) -> str:
+    """Pishgu.interaction_term, dense over the frame, mapped onto the first conv's patches: (n, 12 h1).
+
+    phi's first layer on r_ij = R_i (pv_j - pv_i), pv = [last position / range, last step x scale] and
+    R_i the rotation into i's heading frame, is linear, so it splits into a part of j seen along i's
+    axes and a part of i alone: W R_i pv_j = ux_i (pv_j @ Wa) + uy_i (pv_j @ Wb). With P = [Wa; Wb]
+    applied to every pv_j, (n, 2) axes @ (2, H n) builds all n^2 H pre-activations in one product,
+    minus q_i = (its own j = i term) - bias. Weights exp(-d_ij / range) (from (n, n) offsets) with
+    the diagonal zeroed (1 - EyeLike); the sum over j is a batched (n, H, n) x (n, n, 1) product.
+    n = 1 has no neighbour: a zero sum.
+    """
+    from .model import INTERACTION_TINY
+
+    c = model.config
+    t, leaky, rng, hid = c.t_in, c.negative_slope, c.interaction_range, c.interaction
+    sel = np.zeros((2 * t, 4))  # x_flat @ sel = pv
+    sel[2 * (t - 1):, :2] = np.eye(2) / rng
+    sel[2 * (t - 1):, 2:] = np.eye(2) * c.interaction_step_scale
+    sel[2 * (t - 2): 2 * (t - 1), 2:] = -np.eye(2) * c.interaction_step_scale
+    w_phi = _np(model.inter_phi.weight).T  # (4, H) on local [px, py, vx, vy]
+    # local = (d . u, d . left), left = (-uy, ux): x-parts ux dx + uy dy, y-parts ux dy - uy dx.
+    w_a = np.zeros((4, hid))  # coefficient of ux
+    w_b = np.zeros((4, hid))  # coefficient of uy
+    for k in (0, 2):  # x then y of position (k = 0) and of step (k = 2)
+        w_a[k], w_a[k + 1] = w_phi[k], w_phi[k + 1]
+        w_b[k], w_b[k + 1] = -w_phi[k + 1], w_phi[k]
+    ab = g.op("MatMul", x_flat, g.const(sel @ np.concatenate([w_a, w_b], 1), "pair_ab"))  # (n, 2H): A | B
+    spread = np.zeros((2, 2 * hid))
+    spread[0, :hid], spread[1, hid:] = 1.0, 1.0
+    own = g.gemm(g.op("Mul", ab, g.op("MatMul", axes, g.const(spread, "spread"))),
+                 np.concatenate([np.eye(hid), np.eye(hid)]), -_np(model.inter_phi.bias), name="pair_own")  # (n, H)
+    # (n, H, n) layout: the per-(i, h) subtraction then broadcasts over rows of n, which onnxruntime
+    # runs far faster than over (n, n, H) with spans of H.
+    p = g.reshape(g.op("Transpose", g.reshape(ab, [-1, 2, hid]), perm=[1, 2, 0]), [2, -1])  # (2, H n)
+    pre = g.op("Reshape", g.op("MatMul", axes, p), g.const([0, hid, -1]))  # (n, H, n)
+    phi = g.op("LeakyRelu", g.op("Sub", pre, g.op("Unsqueeze", own, g.const([2]))), alpha=leaky)
+    # Distances from 2-D (n, n) differences of x and y (broadcast (1, n) - (n, 1)).
+    dsq = None
+    for k in range(2):
+        col = g.op("MatMul", x_flat, g.const(sel[:, k: k + 1], "pair_pos"))  # (n, 1)
+        dk = g.op("Sub", g.op("Transpose", col, perm=[1, 0]), col)  # (n, n): p_j - p_i
+        sq = g.op("Mul", dk, dk)
+        dsq = sq if dsq is None else g.op("Add", dsq, sq)
+    dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY / rng ** 2))))
+    off_diag = g.op("Sub", g.const(np.array(1.0)), g.op("EyeLike", dsq))
+    weight = g.op("Mul", g.op("Exp", g.op("Neg", dist)), off_diag)  # (n, n)
+    agg = g.reshape(g.op("MatMul", phi, g.op("Unsqueeze", weight, g.const([2]))), [-1, hid])  # (n, H, 1)
+    mid = g.gemm(agg, _np(model.inter_mid.weight).T, _np(model.inter_mid.bias), act="LeakyRelu", alpha=leaky)
+    w_out, b_out = _np(model.inter_out.weight).T, _np(model.inter_out.bias)
+    return g.gemm(mid, w_out @ patch_extra, b_out @ patch_extra, name="inter_out")
+
+
 def build_graph(model: Pishgu) -> onnx.ModelProto:
     """The channels-last ONNX graph of `model` (eval mode), without metadata."""
     model = model.eval()
@@ -225,8 +277,14 @@ def build_graph(model: Pishgu) -> onnx.ModelProto:
             patch_src[:, 12 * r + j] = steps_map[:, 4 * r + j]
             patch_src[:, 12 * r + 4 + j] = -steps_map[:, 4 * r + j]
             patch_gin[4 * r + j, 12 * r + 8 + j] = patch_gin[d_out + 4 * r + j, 12 * r + 8 + j] = 1.0
-    patches = g.gemm(z, patch_gin, c=g.op("MatMul", src, g.const(patch_src, "patch_src")), act="LeakyRelu",
-                     alpha=leaky)  # (n, 12 h1)
+    patch_c = g.op("MatMul", src, g.const(patch_src, "patch_src"))
+    if c.interaction:  # the neighbour term joins the GIN sum (columns 12 r + 8 + j) before its activation
+        patch_extra = np.zeros((d_out, 12 * h1))
+        for r in range(h1):
+            for j in range(4):
+                patch_extra[4 * r + j, 12 * r + 8 + j] = 1.0
+        patch_c = g.op("Add", patch_c, _interaction(g, model, x_flat, axes, patch_extra))
+    patches = g.gemm(z, patch_gin, c=patch_c, act="LeakyRelu", alpha=leaky)  # (n, 12 h1)
     w_a = _np(model.conv2Da.weight).reshape(64, 8).T  # (channel, kh, kw) x 64
     w_a = np.concatenate([w_a[:4] / pm, -w_a[:4] / pm, w_a[4:]])
     m = g.gemm(g.reshape(patches, [-1, 12]), w_a, _np(model.conv2Da.bias), act="LeakyRelu", alpha=leaky)

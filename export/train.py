@@ -72,10 +72,15 @@ class TrainOptions:
     clip: float = 1.0
     ema: float = 0.0  # exponential moving average of weights (0 = off); validated and exported
     threads: int = 1
+    interaction: int = 0  # neighbour-interaction hidden width (0 = off); needs frame heading
+    interaction_range: float = 10.0
+    interaction_step_scale: float = 1.0
 
     def model_config(self, t_in: int, t_out: int) -> PishguConfig:
         return PishguConfig(t_in=t_in, t_out=t_out, frame=self.frame, cv_residual=self.cv_residual,
-                            output_activation=self.output_activation)
+                            output_activation=self.output_activation, interaction=self.interaction,
+                            interaction_range=self.interaction_range,
+                            interaction_step_scale=self.interaction_step_scale)
 
     def augmenter(self) -> Augment:
         parts = {p.strip() for p in self.augment.split(",") if p.strip()} - {"none"}
@@ -94,6 +99,10 @@ class TrainOptions:
             raise ValueError(f"schedule must be one of {SCHEDULES}")
         if self.epochs < 1 or self.batch_scenes < 1 or not self.lr > 0:
             raise ValueError("epochs and batch_scenes must be >= 1 and lr > 0")
+        if self.interaction < 0 or not self.interaction_range > 0:
+            raise ValueError("--interaction must be >= 0 and --interaction-range > 0")
+        if self.interaction and self.frame != "heading":
+            raise ValueError("--interaction needs --frame heading")
         self.augmenter()
 
 
@@ -171,10 +180,13 @@ def _cbam_fast(h: torch.Tensor, cbam) -> torch.Tensor:
     return h * torch.sigmoid(s.reshape(n, rows, 1))
 
 
-def fast_steps(model: Pishgu, x, disp, frame_index=None, n_frames=None):
+def fast_steps(model: Pishgu, x, disp, frame_index=None, n_frames=None, extra=None):
     c, n, slope = model.config, x.shape[0], model.config.negative_slope
     f = F.leaky_relu(model.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), slope)
-    g = F.leaky_relu(model.conv1(f, frame_index, n_frames), slope).reshape(n, c.t_in, 2)
+    g = model.conv1(f, frame_index, n_frames)
+    if extra is not None:  # the interaction term (Pishgu.interaction_term), as in Pishgu.steps
+        g = g + extra
+    g = F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
     h1, h2, _ = conv_rows(c.t_in)
     # conv2Da (2 x 2, stride 2) on channels [disp, g]: patch order (channel, row, column).
     m = torch.stack([disp, g], 1)[:, :, :2 * h1].reshape(n, 2, h1, 2, 2).permute(0, 2, 1, 3, 4)
@@ -194,7 +206,8 @@ def fast_forward(model: Pishgu, positions, frame_index=None, n_frames=None):
     """Pishgu.forward with :func:`fast_steps` (same parameters, buffers and result)."""
     x, undo = model.to_frame(positions)
     disp = step_displacements(x)
-    steps = fast_steps(model, x, disp, frame_index, n_frames)
+    extra = model.interaction_term(positions, frame_index, n_frames)
+    steps = fast_steps(model, x, disp, frame_index, n_frames, extra)
     if model.config.cv_residual:
         steps = steps + disp[:, -1:]
     return model.from_frame(steps.cumsum(1), undo, positions)
@@ -508,6 +521,12 @@ def add_cli(sub) -> argparse.ArgumentParser:
     p.add_argument("--clip", type=float, default=_D.clip, help="gradient norm clip (0 = off)")
     p.add_argument("--ema", type=float, default=_D.ema, help="weight EMA decay per step (0 = off)")
     p.add_argument("--threads", type=int, default=_D.threads)
+    p.add_argument("--interaction", type=int, default=_D.interaction, metavar="H",
+                   help="neighbour-interaction term of hidden width H (0 = off, the paper's network)")
+    p.add_argument("--interaction-range", type=float, default=_D.interaction_range, metavar="R",
+                   help="interaction distance scale in metres (weights exp(-d / R))")
+    p.add_argument("--interaction-step-scale", type=float, default=_D.interaction_step_scale, metavar="S",
+                   help="factor on the relative last step fed to the interaction term (default 1)")
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")

@@ -47,9 +47,11 @@ def test_frames_in_a_batch_stay_separate():
 
 
 @settings(max_examples=25, deadline=None)
-@given(n=st.integers(1, 12), seed=st.integers(0, 2**16), frame=st.sampled_from(["absolute", "last", "heading"]))
+@given(n=st.integers(1, 12), seed=st.integers(0, 2**16),
+       frame=st.sampled_from(["absolute", "last", "heading", "heading+interaction"]))
 def test_permuting_subjects_permutes_predictions(n, seed, frame):
-    model = _random_model(frame=frame)
+    model = (_random_model(frame="heading", interaction=16, interaction_range=3.0) if frame.endswith("interaction")
+             else _random_model(frame=frame))
     rng = np.random.default_rng(seed)
     x = torch.from_numpy(rng.normal(0, 3, (n, 8, 2)).astype(np.float32).cumsum(1))
     perm = torch.from_numpy(rng.permutation(n))
@@ -57,11 +59,29 @@ def test_permuting_subjects_permutes_predictions(n, seed, frame):
         assert torch.allclose(model(x)[perm], model(x[perm]), atol=1e-4)
 
 
-def test_heading_frame_is_rotation_equivariant():
-    model = _random_model(frame="heading", cv_residual=True, output_activation=False)
+@pytest.mark.parametrize("interaction", [0, 16])
+def test_heading_frame_is_rotation_equivariant(interaction):
+    model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
+                          interaction_range=3.0)
     rng = np.random.default_rng(1)
     x = torch.from_numpy(rng.normal(0, 1, (6, 8, 2)).astype(np.float32).cumsum(1))
     angle = 0.7
     rot = torch.tensor([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]], dtype=torch.float32)
     with torch.no_grad():
         assert torch.allclose(model(x @ rot.T), model(x) @ rot.T, atol=1e-4)
+
+
+def test_interaction_frames_in_a_batch_stay_separate_and_count_parameters():
+    model = _random_model(frame="heading", cv_residual=True, interaction=16, interaction_range=3.0)
+    rng = np.random.default_rng(0)
+    a, b = (torch.from_numpy(rng.normal(size=(k, 8, 2)).astype(np.float32).cumsum(1)) for k in (3, 5))
+    both = torch.cat([b, a])  # frames interleaved out of order: pairs still stay within a frame
+    index = torch.tensor([1] * 5 + [0] * 3)
+    with torch.no_grad():
+        joint = model(both, index, 2)
+        assert torch.allclose(joint[5:], model(a), atol=1e-5) and torch.allclose(joint[:5], model(b), atol=1e-5)
+        assert (model(both)[5:] - model(a)).abs().max() > 1e-5  # one frame: the neighbours matter
+    base = count_parameters(Pishgu(PishguConfig.edge(15, 25)))
+    h = 32
+    assert count_parameters(Pishgu(PishguConfig(15, 25, frame="heading", interaction=h))) == \
+        base + 5 * h + h * h + h + h * 30 + 30 <= 150_000

@@ -29,13 +29,19 @@ def _trained_looking(config, seed=0):
             module.bias.data.fill_(-0.1)
     with torch.no_grad():
         model.conv1.eps.fill_(0.3)
+        if model.config.interaction:  # large enough that a wrong neighbour term shows
+            for layer in (model.inter_phi, model.inter_mid, model.inter_out):
+                layer.weight.mul_(3.0)
     return model.eval()
 
 
 @pytest.mark.parametrize("config", [
     PishguConfig.paper(8, 12), PishguConfig.paper(15, 25), PishguConfig.edge(8, 12), PishguConfig.edge(15, 25),
     PishguConfig(frame="last", cv_residual=True), PishguConfig(frame="heading", output_activation=True),
-], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}")
+    PishguConfig(t_in=15, t_out=25, frame="heading", cv_residual=True, output_activation=False, interaction=32),
+    PishguConfig(frame="heading", output_activation=True, interaction=8, interaction_range=3.0,
+                 interaction_step_scale=5.0),
+], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
@@ -52,4 +58,26 @@ def test_export_matches_torch_for_every_n(tmp_path, config):
     with torch.no_grad():
         want = model(torch.from_numpy(x)).numpy()
     assert np.allclose(predictor.predict(x), want, atol=1e-4)
-    assert count_parameters(model) in (107_905, 132_759)
+    if not config.interaction:
+        assert count_parameters(model) in (107_905, 132_759)
+    else:
+        assert count_parameters(model) <= 150_000
+
+
+def test_interaction_term_matters_and_is_off_by_default():
+    config = PishguConfig(t_in=15, t_out=25, frame="heading", cv_residual=True, output_activation=False,
+                          interaction=32)
+    model = _trained_looking(config)
+    x = torch.from_numpy(np.cumsum(np.random.default_rng(4).normal(0, 1.0, (6, 15, 2)), 1).astype(np.float32))
+    with torch.no_grad():
+        with_term = model(x)
+        model.inter_out.weight.zero_()
+        model.inter_out.bias.zero_()
+        without = model(x)
+        plain = Pishgu(PishguConfig.edge(15, 25)).eval()
+        plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("inter_")})
+        assert (with_term - without).abs().max() > 1e-3
+        assert torch.allclose(without, plain(x), atol=1e-5)  # a zero term is the plain network
+    assert not any(k.startswith("inter_") for k in Pishgu(PishguConfig.edge(15, 25)).state_dict())
+    with pytest.raises(ValueError):
+        PishguConfig(frame="last", interaction=8)

@@ -88,7 +88,8 @@ def test_augment_moves_whole_scenes_rigidly():
     assert s.obs.shape == b.obs.shape and not torch.allclose(s.fut, b.fut)
 
 
-@pytest.mark.parametrize("cfg", [PishguConfig.edge(), PishguConfig.paper(), PishguConfig.edge(15, 25)])
+@pytest.mark.parametrize("cfg", [PishguConfig.edge(), PishguConfig.paper(), PishguConfig.edge(15, 25),
+                                 replace(PishguConfig.edge(15, 25), interaction=32, interaction_range=3.0)])
 def test_fast_forward_matches_module(cfg):
     torch.manual_seed(0)
     w = synthetic(10, 2, cfg.t_in, cfg.t_out)
@@ -204,3 +205,16 @@ def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
     assert args2.func(args2) == 0
     meta2 = {p.key: p.value for p in onnx.load(str(tmp_path / "b.onnx")).metadata_props}
     assert ModelSpec.from_metadata(meta2).metrics["test"] == card.metrics["test"]
+
+
+def test_interaction_options_reach_the_model_and_the_command():
+    o = train.TrainOptions(interaction=16, interaction_range=5.0)
+    cfg = o.model_config(15, 25)
+    assert cfg.interaction == 16 and cfg.interaction_range == 5.0
+    with pytest.raises(ValueError):
+        replace(o, frame="last").check()
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--domain", "us101", "--interaction", "16", "--interaction-range", "5"])
+    assert train.options_from_args(args).interaction == 16
+    assert "--interaction 16 --interaction-range 5.0" in train.command_of(args)
