@@ -46,7 +46,7 @@ def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
     diff = export(model, _spec(config), path, check_sizes=SIZES)  # runs onnx.checker (full) and compare
-    assert set(SIZES) <= set(diff) and diff["rel"] < 1e-4
+    assert set(SIZES) <= set(diff) and diff["rel"] < 1e-4 and diff["rounding"] < 4.0
     proto = onnx.load(str(path))
     (inp,), (out,) = proto.graph.input, proto.graph.output
     assert [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim] == ["n", config.t_in, 2]
