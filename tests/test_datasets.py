@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from shared_figures import ETH_UCY_TEST
 
 from pishgu_edge.datasets import (
     US101_TEST,
@@ -25,15 +26,6 @@ from pishgu_edge.datasets import (
 )
 from pishgu_edge.errors import DataError
 from pishgu_edge.metrics import ade, constant_velocity, fde, rmse_at
-
-# split: samples, scenes, mean / max subjects per scene (../shared/README.md)
-ETH_UCY_TEST = {
-    "eth": (181, 70, 2.59, 5),
-    "hotel": (1053, 301, 3.50, 8),
-    "univ": (24334, 947, 25.70, 57),
-    "zara1": (2253, 602, 3.74, 14),
-    "zara2": (5833, 921, 6.33, 14),
-}
 
 
 def _write(path: Path, text: str) -> Path:

@@ -4,21 +4,13 @@ import types
 
 import numpy as np
 import pytest
+from shared_figures import CV_TEST as CV_TABLE
 
 from pishgu_edge.datasets import sgan_windows, us101_windows
 from pishgu_edge.domains import get_domain
 from pishgu_edge.errors import InputError, ModelError
 from pishgu_edge.evaluate import add_cli, cv_predict_fn, evaluate, predict_windows, run, score
 from pishgu_edge.metrics import constant_velocity
-
-# ../shared/README.md: constant velocity ADE / FDE on the ETH/UCY test sets
-CV_TABLE = {
-    "eth": (0.9954, 2.2344),
-    "hotel": (0.3227, 0.6169),
-    "univ": (0.5242, 1.1651),
-    "zara1": (0.4313, 0.9604),
-    "zara2": (0.3257, 0.7285),
-}
 
 
 def _parser():

@@ -7,27 +7,12 @@ import json
 
 import numpy as np
 import pytest
+from shared_figures import CV_TEST as CV_ROW
+from shared_figures import ETH_UCY_TEST, PAPER_ROW
 
 from pishgu_edge.cli import main
 from pishgu_edge.predictor import Predictor
 
-# The authors' weights through their own code on the Social-GAN test sets (../shared/README.md),
-# which is the paper's Table 2 Pishgu row to two decimals: ADE / FDE in metres.
-PAPER_ROW = {
-    "eth": (1.100, 2.242, 181, 70),
-    "hotel": (1.175, 2.175, 1053, 301),
-    "univ": (0.674, 1.370, 24334, 947),
-    "zara1": (0.453, 0.917, 2253, 602),
-    "zara2": (0.369, 0.733, 5833, 921),
-}
-# Constant velocity on the same windows (../shared/README.md), to 4 decimals.
-CV_ROW = {
-    "eth": (0.9954, 2.2344),
-    "hotel": (0.3227, 0.6169),
-    "univ": (0.5242, 1.1651),
-    "zara1": (0.4313, 0.9604),
-    "zara2": (0.3257, 0.7285),
-}
 CHECKPOINTS = ("eth", "hotel", "univ", "zara1", "zara2", "virat", "ngsim")
 SIZES = (1, 2, 5, 17, 64, 158)
 # float32 rounding, relative to the scene's coordinate magnitude (measured worst: 3.1e-6, ngsim n64)
@@ -45,7 +30,8 @@ def _run_eval(shared, tmp_path, split, how):
 def test_paper_row(shared, tmp_path, split, capsys):
     res = _run_eval(shared, tmp_path, split, ["--model", f"{split}-paper"])
     capsys.readouterr()
-    ade, fde, samples, scenes = PAPER_ROW[split]
+    ade, fde = PAPER_ROW[split]
+    samples, scenes = ETH_UCY_TEST[split][:2]
     assert (res["samples"], res["scenes"], res["domain"]) == (samples, scenes, split)
     assert abs(res["ade"] - ade) < 0.005 and abs(res["fde"] - fde) < 0.005, (res["ade"], res["fde"])
 
