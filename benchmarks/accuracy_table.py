@@ -25,9 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pishgu_edge.datasets import load_windows  # noqa: E402
-from pishgu_edge.domains import ETH_UCY_SPLITS, get_domain  # noqa: E402
+from pishgu_edge.domains import (  # noqa: E402
+    ETH_UCY_SPLITS,
+    get_domain,
+    model_domain,  # noqa: E402
+)
 from pishgu_edge.errors import PishguError  # noqa: E402
-from pishgu_edge.evaluate import cv_predict_fn, evaluate, model_domain  # noqa: E402
+from pishgu_edge.evaluate import cv_predict_fn, evaluate  # noqa: E402
 from pishgu_edge.predictor import Predictor  # noqa: E402
 from pishgu_edge.registry import bundled_models  # noqa: E402
 

@@ -88,27 +88,17 @@ def reference_session(kind: str = "gemm"):
     return lambda: session.run(None, {"x": x})
 
 
-def _burst(fn, calls: int) -> float:
-    """Median CPU time of the calling thread per call: with one intra-op thread onnxruntime runs on the
-    caller, and CPU time does not count the time other processes hold the core (wall time does)."""
-    clock = time.thread_time
-    times = []
-    for _ in range(calls):
-        t0 = clock()
-        fn()
-        times.append(clock() - t0)
-    return float(np.median(times))
-
-
 def measure(model_override=None, slowdown: int = 1, rounds: int = 15, calls: int = 25) -> dict:
+    """Per case, model and reference in alternating bursts of `calls` calls, `rounds` rounds; the
+    figure is the calling thread's CPU time (with one intra-op thread onnxruntime runs on the
+    caller, and CPU time does not count the time other processes hold the core; wall time does)."""
     from pishgu_edge import Predictor
-    from pishgu_edge.bench import synthetic_frames
-    from pishgu_edge.evaluate import model_domain
+    from pishgu_edge.domains import model_domain
+    from pishgu_edge.timing import interleaved, synthetic_frames
 
     references = {kind: reference_session(kind) for kind in {c[2] for c in CASES.values()}}
     out = {}
     for case, (model, subjects, kind) in CASES.items():
-        reference = references[kind]
         predictor = Predictor(model_override or model, threads=1)
         frame = synthetic_frames(model_domain(predictor.spec), [subjects], np.random.default_rng(0))[0]
 
@@ -116,18 +106,10 @@ def measure(model_override=None, slowdown: int = 1, rounds: int = 15, calls: int
             for _ in range(slowdown):
                 predictor.predict(frame)
 
-        for _ in range(10):
-            run_model()
-            reference()
-        ratios, model_ms, ref_ms = [], [], []
-        for _ in range(rounds):
-            m = _burst(run_model, calls)
-            r = _burst(reference, calls)
-            ratios.append(m / r)
-            model_ms.append(m * 1e3)
-            ref_ms.append(r * 1e3)
-        out[case] = {"ratio": float(np.median(ratios)), "model_ms": float(np.median(model_ms)),
-                     "reference_ms": float(np.median(ref_ms)),
+        res = interleaved({"model": run_model, "reference": references[kind]}, rounds, calls, warmup=10)
+        ratios = res["model"].cpu / res["reference"].cpu
+        out[case] = {"ratio": float(np.median(ratios)), "model_ms": float(np.median(res["model"].cpu)) * 1e3,
+                     "reference_ms": float(np.median(res["reference"].cpu)) * 1e3,
                      "spread": float(np.percentile(ratios, 75) / np.percentile(ratios, 25))}
     return out
 
@@ -135,7 +117,7 @@ def measure(model_override=None, slowdown: int = 1, rounds: int = 15, calls: int
 def _machine() -> dict:
     import onnxruntime as ort
 
-    from pishgu_edge.bench import cpu_model
+    from pishgu_edge.timing import cpu_model
 
     return {"cpu": cpu_model(), "onnxruntime": ort.__version__, "python": platform.python_version()}
 

@@ -5,14 +5,14 @@
 Writes ``scaling_<model>_t<threads>.md`` (a markdown table) and ``.png`` (log-log plot of frame
 and per-sample latency against subjects; needs matplotlib) under ``--out``. Each size is timed in
 interleaved rounds (every size once per round, a short burst each), median over rounds; frames are
-``pishgu_edge.bench`` synthetic random walks for the model's domain, timed through ``Predictor``.
+``pishgu_edge.timing`` synthetic random walks for the model's domain, timed through ``Predictor``.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,36 +25,24 @@ SIZES = (1, 2, 4, 8, 16, 32, 64, 128, 158, 256, 512, 1024, 2048, 4096)
 
 def measure(model: str, threads: int, sizes=SIZES, rounds: int = 7, budget_ms: float = 40.0, seed: int = 0):
     from pishgu_edge import Predictor
-    from pishgu_edge.bench import synthetic_frames
-    from pishgu_edge.evaluate import model_domain
+    from pishgu_edge.domains import model_domain
+    from pishgu_edge.timing import interleaved, synthetic_frames, time_calls
 
     predictor = Predictor(model, threads=threads)
     domain = model_domain(predictor.spec)
     rng = np.random.default_rng(seed)
     frames = {n: synthetic_frames(domain, [n], rng)[0] for n in sizes}
+    fns = {n: functools.partial(predictor.predict, x) for n, x in frames.items()}
     calls = {}
-    for n, x in frames.items():  # warm-up, and calls per burst from a first timing
-        predictor.predict(x)
-        t0 = time.perf_counter()
-        predictor.predict(x)
-        calls[n] = int(np.clip(budget_ms / 1e3 / max(time.perf_counter() - t0, 1e-6), 3, 200))
-    per_round = {n: [] for n in sizes}
-    cpu_round = {n: [] for n in sizes}
-    for _ in range(rounds):
-        for n, x in frames.items():
-            times, cpu = [], []
-            for _ in range(calls[n]):
-                c0, t0 = time.thread_time(), time.perf_counter()
-                predictor.predict(x)
-                times.append(time.perf_counter() - t0)
-                cpu.append(time.thread_time() - c0)
-            per_round[n].append(np.median(times))
-            cpu_round[n].append(np.median(cpu))
+    for n, fn in fns.items():  # warm-up, and calls per burst from a first timing
+        first = float(time_calls(fn, calls=1, warmup=1).wall[0])
+        calls[n] = int(np.clip(budget_ms / 1e3 / max(first, 1e-6), 3, 200))
+    per_round = interleaved(fns, rounds, calls)
     rows = []
     for n in sizes:
-        ms = float(np.median(per_round[n])) * 1e3
+        ms = float(np.median(per_round[n].wall)) * 1e3
         rows.append({"subjects": n, "frame_ms": ms, "per_sample_us": ms * 1e3 / n, "fps": 1e3 / ms,
-                     "frame_cpu_ms": float(np.median(cpu_round[n])) * 1e3})
+                     "frame_cpu_ms": float(np.median(per_round[n].cpu)) * 1e3})
     return {"model": predictor.spec.name, "threads": threads, "rounds": rounds, "rows": rows}
 
 
@@ -75,13 +63,13 @@ def markdown(res) -> str:
 
 
 def plot(res, path: Path) -> bool:
-    try:
-        import matplotlib
+    from pishgu_edge.cli.plots import pyplot
+    from pishgu_edge.errors import PishguError
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib not installed: no plot", file=sys.stderr)
+    try:
+        plt = pyplot()
+    except PishguError as e:
+        print(f"{e}: no plot", file=sys.stderr)
         return False
     n = np.array([r["subjects"] for r in res["rows"]])
     frame = np.array([r["frame_ms"] for r in res["rows"]])

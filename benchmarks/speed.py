@@ -24,7 +24,6 @@ import json
 import os
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
@@ -33,15 +32,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"
-
-
-def _burst(fn, x, calls: int) -> float:
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        fn(x)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e3
 
 
 def straightforward_export(model, t_in: int, path: Path) -> Path:
@@ -61,8 +51,8 @@ def measure(threads: int, subjects: int, rounds: int, seed: int = 0) -> dict:
 
     from export.checkpoints import load_paper_checkpoint
     from pishgu_edge import Predictor, get_domain
-    from pishgu_edge.bench import synthetic_frames
-    from pishgu_edge.predictor import _session_options
+    from pishgu_edge.predictor import session_options
+    from pishgu_edge.timing import interleaved, synthetic_frames
 
     torch.set_num_threads(threads)
     model = load_paper_checkpoint(SHARED / "reference" / "official_checkpoints" / "ngsim.pt")
@@ -70,11 +60,11 @@ def measure(threads: int, subjects: int, rounds: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     frame = synthetic_frames(domain, [subjects], rng)[0]
     ours = Predictor("ngsim-paper", threads=threads)
-    session = ours._session
+    session = ours.session
     with tempfile.TemporaryDirectory() as tmp:
         naive_path = straightforward_export(model, domain.t_in, Path(tmp) / "naive.onnx")
-        naive = ort.InferenceSession(str(naive_path), _session_options(threads), providers=["CPUExecutionProvider"])
-        no_daz = _session_options(threads)
+        naive = ort.InferenceSession(str(naive_path), session_options(threads), providers=["CPUExecutionProvider"])
+        no_daz = session_options(threads)
         no_daz.add_session_config_entry("session.set_denormal_as_zero", "0")
         naive_slow = ort.InferenceSession(str(naive_path), no_daz, providers=["CPUExecutionProvider"])
 
@@ -88,7 +78,7 @@ def measure(threads: int, subjects: int, rounds: int, seed: int = 0) -> dict:
 
     variants = {
         "ours": ours.predict,
-        "ours (session)": lambda x: session.run(None, {"positions": x}),
+        "ours (session)": lambda x: session.run(None, ours.session_inputs(x)),
         "straightforward": lambda x: naive.run(None, {"positions": x}),
         "straightforward (no DAZ)": lambda x: naive_slow.run(None, {"positions": x}),
         "torch eager": torch_eager,
@@ -100,16 +90,10 @@ def measure(threads: int, subjects: int, rounds: int, seed: int = 0) -> dict:
         got = np.asarray(variants[name](frame)[0] if name != "ours" else variants[name](frame))
         assert np.abs(got - want).max() <= 1e-3 * max(1.0, np.abs(want).max()), name
     calls = {"ours per-sample": 2, "straightforward (no DAZ)": 3, "torch eager": 10}
-    for fn in variants.values():  # warm-up
-        for _ in range(3):
-            fn(frame)
-    per_round = {name: [] for name in variants}
-    for _ in range(rounds):
-        for name, fn in variants.items():
-            per_round[name].append(_burst(fn, frame, calls.get(name, 30)))
+    timed = interleaved(variants, rounds, {name: calls.get(name, 30) for name in variants}, items=[frame], warmup=3)
+    per_round = {name: t.wall * 1e3 for name, t in timed.items()}
     ms = {name: float(np.median(v)) for name, v in per_round.items()}
-    base = np.asarray(per_round["ours"])
-    ratios = {name: float(np.median(np.asarray(v) / base)) for name, v in per_round.items()}
+    ratios = {name: float(np.median(v / per_round["ours"])) for name, v in per_round.items()}
     return {"threads": threads, "subjects": subjects, "rounds": rounds, "frame_ms": ms,
             "ratio_to_ours": ratios, "onnxruntime": ort.__version__, "torch": torch.__version__}
 

@@ -1,8 +1,8 @@
-"""`python -m export train | import-paper | ...`: the training side's command line."""
+"""`python -m export train | import-paper | bundle`: the training side's command line."""
 import argparse
 import sys
 
-from . import paper, train
+from . import bundle, paper, train
 
 
 def main(argv=None) -> int:
@@ -10,6 +10,7 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     train.add_cli(sub)
     paper.add_cli(sub)
+    bundle.add_cli(sub)
     args = parser.parse_args(argv)
     return args.func(args) or 0
 

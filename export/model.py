@@ -4,15 +4,21 @@
     [step displacements, GIN features] (T_in x 2) -> conv 2x2/s2 (64) -> CBAM -> conv 2x1/s2 (128)
     -> CBAM -> conv 2x1/s2 (256) -> CBAM -> 1x1 conv to 2*T_out steps -> cumulative sum -> [frame]^-1
 
+One forward, channels-last. After the first convolution every feature map is one column wide, so
+the maps are kept as (n, rows, channels): each stride-2 convolution is a linear layer over pairs of
+rows, and CBAM's 7x7 spatial convolution meets only its middle kernel column, a banded rows x rows
+product. Same function and parameters (the authors' state_dict loads strictly) as the NCHW network,
+several times faster to train on a CPU; `tests/test_model.py` checks it against the authors' outputs.
+`export/onnx_export.py` builds the ONNX graph block by block from the methods below.
+
 No torch_geometric: the graph is fully connected within a frame, so a subject's neighbour sum is
 `sum over its frame - itself`, O(n). Batches of many frames carry a frame index (segment sums),
 so one frame never sees another.
 
 Optional (`PishguConfig.interaction` > 0, heading frame only, off by default): a neighbour term
 added to the GIN output, a distance-weighted sum of features of each same-frame neighbour's last
-position and step relative to the subject, in the subject's heading frame (pair lists in torch,
-dense n x n in the ONNX graph). The GIN alone only sums neighbours' own-frame features, so it
-never sees where a neighbour is.
+position and step relative to the subject, in the subject's heading frame. The GIN alone only sums
+neighbours' own-frame features, so it never sees where a neighbour is.
 
 `PishguConfig.paper()` is faithful to the authors' release (absolute coordinates into fc, step
 displacements with a zero first step, leaky ReLU on the final output); the other options are the
@@ -20,51 +26,85 @@ project's own variant (see `PishguConfig.edge()`).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pishgu_edge.neighbours import neighbour_lists
+
 FRAMES = ("absolute", "last", "heading")
+
+
+def _help(text: str, **extra) -> dict:
+    """Field metadata: the help text of the generated command-line flag (export/train.py)."""
+    return {"help": text, **extra}
 
 
 @dataclass(frozen=True)
 class PishguConfig:
-    t_in: int = 8
-    t_out: int = 12
-    # Coordinates the network sees: "absolute" (the authors'), "last" (offsets from each subject's
-    # last observed position) or "heading" (those offsets rotated so the last step points along +x).
-    frame: str = "absolute"
-    # Predict a residual over constant velocity instead of raw steps.
-    cv_residual: bool = False
-    # Leaky ReLU on the network's final output (the authors' release has it; it limits backward steps).
-    output_activation: bool = True
-    negative_slope: float = 0.01
-    # Neighbour interaction (0 = off, the paper's network): hidden width H of a term added to the
-    # GIN output, extra_i = MLP2(sum_{j != i, same frame} exp(-d_ij / range) phi(r_ij)), with r_ij
-    # j's last position and last step relative to i's, in i's heading frame (positions / range).
-    interaction: int = 0
-    interaction_range: float = 10.0
-    interaction_step_scale: float = 1.0  # the relative last step enters phi times this
+    t_in: int = field(default=8, metadata=_help("observed steps (set by the domain)", cli=False))
+    t_out: int = field(default=12, metadata=_help("predicted steps (set by the domain)", cli=False))
+    frame: str = field(default="absolute", metadata=_help(
+        "coordinates the network sees: absolute (the authors'), last (offsets from each subject's last "
+        "position) or heading (those offsets rotated so the last step points along +x)", choices=FRAMES))
+    cv_residual: bool = field(default=False, metadata=_help("predict a residual over constant velocity"))
+    output_activation: bool = field(default=True, metadata=_help(
+        "leaky ReLU on the final output (the authors' release has it)"))
+    negative_slope: float = field(default=0.01, metadata=_help("leaky ReLU slope"))
+    # extra_i = MLP2(sum_{j != i, same frame} exp(-d_ij / range) phi(r_ij)), with r_ij j's last position
+    # and last step relative to i's, in i's heading frame (positions / range).
+    interaction: int = field(default=0, metadata=_help(
+        "neighbour-interaction term of hidden width H (0 = off, the paper's network); needs frame heading"))
+    interaction_range: float = field(default=10.0, metadata=_help(
+        "interaction distance scale R in the model's units (weights exp(-d / R))"))
+    interaction_step_scale: float = field(default=1.0, metadata=_help(
+        "factor on the relative last step fed to the interaction term"))
+    # Locality: with a radius R > 0 the GIN sum and the interaction term run over each subject's
+    # max_neighbours nearest others closer than R (pishgu_edge.neighbours), so a subject farther
+    # than R has exactly no influence, and cost is linear in n. 0 = the whole frame (the paper's).
+    # Shrinkage towards constant velocity: the learned residual times this (1 = as trained). Chosen after
+    # training on held-out data sets (experiments/shrink.py); folded into the last layer, no inference cost.
+    residual_scale: float = field(default=1.0, metadata=_help(
+        "scale of the learned residual over constant velocity (needs cv_residual; 1 = as trained)", cli=False))
+    # Speed normalisation: the heading frame divided by each subject's last step length (at least
+    # speed_floor units per step), so a fast and a slow walker on the same path look the same.
+    speed_floor: float = field(default=0.0, metadata=_help(
+        "heading frame scaled by 1 / max(last step length, this) in units per step (0 = off)"))
+    neighbour_radius: float = field(default=0.0, metadata=_help(
+        "neighbourhood radius R in the model's units (0 = every subject of the frame, the paper's GIN)"))
+    max_neighbours: int = field(default=16, metadata=_help("at most this many nearest neighbours within R"))
 
     def __post_init__(self):
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
-        if self.t_in < 4:
-            raise ValueError(f"t_in must be >= 4 for three stride-2 convolutions, got {self.t_in}")
+        if self.t_in < 4 or conv_rows(self.t_in)[2] != 1:
+            raise ValueError(f"t_in={self.t_in} must leave one row after three stride-2 convolutions (4 <= t_in "
+                             "<= 15 and the like)")
+        if self.t_out < 1:
+            raise ValueError(f"t_out must be >= 1, got {self.t_out}")
         if self.interaction < 0 or not self.interaction_range > 0 or not self.interaction_step_scale > 0:
             raise ValueError("interaction must be >= 0, interaction_range and interaction_step_scale > 0")
         if self.interaction and self.frame != "heading":
             raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
+        if not 0 <= self.residual_scale <= 1 or (self.residual_scale != 1 and not self.cv_residual):
+            raise ValueError("residual_scale must be in [0, 1] and needs cv_residual")
+        if self.speed_floor < 0 or (self.speed_floor and self.frame != "heading"):
+            raise ValueError("speed_floor must be >= 0 and needs frame='heading'")
+        if self.neighbour_radius < 0 or self.max_neighbours < 1:
+            raise ValueError("neighbour_radius must be >= 0 and max_neighbours >= 1")
+        if self.neighbour_radius and self.frame == "absolute":
+            raise ValueError("neighbour_radius needs a relative frame (last or heading): the runtime shifts each "
+                             "track by its own last position")
 
     @classmethod
     def paper(cls, t_in: int = 8, t_out: int = 12) -> "PishguConfig":
         return cls(t_in=t_in, t_out=t_out)
 
     @classmethod
-    def edge(cls, t_in: int = 8, t_out: int = 12) -> "PishguConfig":
-        return cls(t_in=t_in, t_out=t_out, frame="heading", cv_residual=True, output_activation=False)
+    def edge(cls, t_in: int = 8, t_out: int = 12, **options) -> "PishguConfig":
+        return cls(t_in=t_in, t_out=t_out, frame="heading", cv_residual=True, output_activation=False, **options)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -76,6 +116,26 @@ def conv_rows(t_in: int) -> tuple[int, int, int]:
     h2 = (h1 - 2) // 2 + 1
     h3 = (h2 - 2) // 2 + 1
     return h1, h2, h3
+
+
+def conv_linear(x, conv: nn.Conv2d):
+    """A convolution applied to its flattened patches x (..., in_channels * kh * kw)."""
+    return F.linear(x, conv.weight.flatten(1), conv.bias)
+
+
+def row_pairs(h, rows_out: int):
+    """Patches of a (2 x 1) stride-2 conv on a channels-last map (n, H, C): (n, rows_out, C * 2), (c, kh) order."""
+    n, _, c = h.shape
+    return h[:, :2 * rows_out].reshape(n, rows_out, 2, c).transpose(2, 3).reshape(n, rows_out, 2 * c)
+
+
+def band_matrix(kernel, rows: int):
+    """(k_in, rows, rows): a 1-D 'same' convolution along rows with kernel (k_in, K) as a product."""
+    half = kernel.shape[1] // 2
+    j = torch.arange(rows)
+    offset = j[:, None] - j[None, :] + half  # input row, output row -> kernel tap
+    inside = (offset >= 0) & (offset < kernel.shape[1])
+    return kernel[:, offset.clamp(0, kernel.shape[1] - 1)] * inside.to(kernel.dtype)
 
 
 class MLP(nn.Module):
@@ -98,8 +158,10 @@ class GIN(nn.Module):
         self.nn = MLP(d, d // 2, d // 4, slope)
         self.nn2 = MLP(d, d // 2, d // 4, slope)
 
-    def forward(self, f, frame_index=None, n_frames: int | None = None):
-        if frame_index is None:  # one frame
+    def forward(self, f, frame_index=None, n_frames: int | None = None, neighbours=None):
+        if neighbours is not None:  # bounded neighbourhoods (n, K), -1 padded
+            others = (f[neighbours.clamp_min(0)] * (neighbours >= 0)[..., None].to(f.dtype)).sum(1)
+        elif frame_index is None:  # one frame
             others = f.sum(0, keepdim=True) - f
         else:
             totals = f.new_zeros(n_frames, f.shape[1]).index_add_(0, frame_index, f)
@@ -114,9 +176,9 @@ class ChannelGate(nn.Module):
         # Indices 1 and 3 match the authors' state_dict (flatten, linear, relu, linear).
         self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels))
 
-    def forward(self, x):
-        gate = self.mlp(x.mean((2, 3))) + self.mlp(x.amax((2, 3)))
-        return x * torch.sigmoid(gate)[:, :, None, None]
+    def forward(self, h):  # h (n, rows, C)
+        gate = self.mlp(h.mean(1)) + self.mlp(h.amax(1))
+        return h * torch.sigmoid(gate)[:, None, :]
 
 
 class SpatialConv(nn.Module):
@@ -125,8 +187,11 @@ class SpatialConv(nn.Module):
         self.conv = nn.Conv2d(2, 1, 7, padding=3, bias=False)
         self.bn = nn.BatchNorm2d(1, eps=1e-5, momentum=0.01)
 
-    def forward(self, x):
-        return self.bn(self.conv(x))
+    def forward(self, pooled):  # pooled (n, 2, rows): [max, mean] over channels of a one-column map
+        n, _, rows = pooled.shape
+        band = band_matrix(self.conv.weight[0, :, :, 3], rows)  # a one-column map meets kernel column 3 only
+        s = (pooled.reshape(n, 2 * rows) @ band.reshape(2 * rows, rows)).reshape(n, 1, rows, 1)
+        return self.bn(s).reshape(n, rows)
 
 
 class SpatialGate(nn.Module):
@@ -134,9 +199,9 @@ class SpatialGate(nn.Module):
         super().__init__()
         self.spatial = SpatialConv()
 
-    def forward(self, x):
-        pooled = torch.cat([x.amax(1, keepdim=True), x.mean(1, keepdim=True)], 1)
-        return x * torch.sigmoid(self.spatial(pooled))
+    def forward(self, h):  # h (n, rows, C)
+        pooled = torch.stack([h.amax(2), h.mean(2)], 1)
+        return h * torch.sigmoid(self.spatial(pooled))[:, :, None]
 
 
 class CBAM(nn.Module):
@@ -144,8 +209,8 @@ class CBAM(nn.Module):
         super().__init__()
         self.ChannelGate, self.SpatialGate = ChannelGate(channels), SpatialGate()
 
-    def forward(self, x):
-        return self.SpatialGate(self.ChannelGate(x))
+    def forward(self, h):
+        return self.SpatialGate(self.ChannelGate(h))
 
 
 def step_displacements(p):
@@ -199,9 +264,8 @@ class Pishgu(nn.Module):
             self.inter_phi = nn.Linear(4, h)
             self.inter_mid = nn.Linear(h, h)
             self.inter_out = nn.Linear(h, 2 * t)
-        if conv_rows(t)[2] != 1:
-            raise ValueError(f"t_in={t} leaves {conv_rows(t)[2]} rows after the convolutions; expected 1")
 
+    # Each method below is one block of the ONNX graph (export/onnx_export.py builds them in this order).
     def to_frame(self, positions):
         """Positions in the coordinates the network sees, plus what is needed to undo it."""
         if self.config.frame == "absolute":
@@ -211,24 +275,26 @@ class Pishgu(nn.Module):
         if self.config.frame == "last":
             return rel, (last, None)
         u, left = heading_axes(positions)
+        if self.config.speed_floor:  # scaled axes: the frame's unit is the subject's own last step
+            scale = (positions[:, -1] - positions[:, -2]).norm(dim=-1, keepdim=True).clamp_min(self.config.speed_floor)
+            u, left = u / scale, left / scale
         local = torch.stack([(rel * u[:, None]).sum(-1), (rel * left[:, None]).sum(-1)], -1)
         return local, (last, (u, left))
 
-    def from_frame(self, offsets, undo, positions):
-        """Future offsets from the last observed position (network frame) -> absolute positions."""
-        if undo is None:
-            return positions[:, -1:] + offsets
-        last, axes = undo
-        if axes is not None:
-            u, left = axes
-            offsets = offsets[..., :1] * u[:, None] + offsets[..., 1:] * left[:, None]
-        return last + offsets
+    def neighbour_lists(self, positions, frame_index=None):
+        """(n, K) long neighbour lists of a model with a radius (computed by the runtime's code), else None."""
+        c = self.config
+        if not c.neighbour_radius:
+            return None
+        index = None if frame_index is None else frame_index.cpu().numpy()
+        lists = neighbour_lists(positions[:, -1].detach().cpu().numpy(), c.neighbour_radius, c.max_neighbours, index)
+        return torch.from_numpy(lists).to(positions.device)
 
-    def interaction_term(self, positions, frame_index=None, n_frames=None):
+    def interaction_term(self, positions, frame_index=None, n_frames=None, neighbours=None):
         """(n, 2 T_in) added to the GIN output, or None when the config has no interaction.
 
-        sum over distinct same-frame pairs (pair lists, so many frames batch cheaply); the ONNX
-        graph computes the same sum densely over one frame.
+        A sum over distinct same-frame pairs (from the neighbour lists, or all pairs of a frame); the
+        ONNX graph computes the same sum over the lists, or densely over one frame.
         """
         c = self.config
         if not c.interaction:
@@ -237,7 +303,11 @@ class Pishgu(nn.Module):
         u, left = heading_axes(positions)
         step = (positions[:, -1] - positions[:, -2]) * c.interaction_step_scale
         pv = torch.cat([positions[:, -1] / r, step], 1)  # (n, 4)
-        i, j = frame_pairs(n, frame_index, n_frames)
+        if neighbours is not None:
+            valid = neighbours >= 0
+            i, j = torch.arange(n).repeat_interleave(neighbours.shape[1])[valid.reshape(-1)], neighbours[valid]
+        else:
+            i, j = frame_pairs(n, frame_index, n_frames)
         d = (pv[j] - pv[i]).reshape(-1, 2, 2)  # (pairs, [position, step], xy) in world axes
         ui, li = u[i][:, None], left[i][:, None]
         local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, 4)
@@ -246,35 +316,61 @@ class Pishgu(nn.Module):
         agg = phi.new_zeros(n, phi.shape[1]).index_add_(0, i, phi)
         return self.inter_out(F.leaky_relu(self.inter_mid(agg), slope))
 
-    def steps(self, x, disp, frame_index=None, n_frames=None, extra=None):
-        """The network proper: frame coordinates and steps (n, T_in, 2) -> future steps (n, T_out, 2).
-
-        extra (n, 2 T_in), the interaction term, is added to the GIN output before its activation.
-        """
+    def encode(self, x, disp, frame_index=None, n_frames=None, extra=None, neighbours=None):
+        """fc on [coordinates, steps], the GIN over the frame (+ the interaction term): (n, T_in, 2)."""
         c, n, slope = self.config, x.shape[0], self.config.negative_slope
         f = F.leaky_relu(self.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), slope)
-        g = self.conv1(f, frame_index, n_frames)
+        g = self.conv1(f, frame_index, n_frames, neighbours)
         if extra is not None:
             g = g + extra
-        g = F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
-        m = torch.stack([disp, g], 1)  # (n, 2, T_in, 2): channel 0 displacements, channel 1 GIN
-        m = self.cbam1(F.leaky_relu(self.conv2Da(m), slope))
-        m = self.cbam2(F.leaky_relu(self.conv2Db(m), slope))
-        m = self.cbam3(F.leaky_relu(self.conv2Dc(m), slope))
-        out = self.conv2Dd(m)
-        if c.output_activation:
-            out = F.leaky_relu(out, slope)
-        return out.reshape(n, c.t_out, 2)
+        return F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
 
-    def forward(self, positions, frame_index=None, n_frames: int | None = None):
+    def first_conv(self, disp, g):
+        """conv 2x2/s2 on the 2-channel map [steps, GIN] (n, 2, T_in, 2) -> channels-last (n, h1, 64)."""
+        n, h1 = disp.shape[0], conv_rows(self.config.t_in)[0]
+        m = torch.stack([disp, g], 1)[:, :, :2 * h1]  # rows beyond the last full patch are never read
+        patches = m.reshape(n, 2, h1, 2, 2).permute(0, 2, 1, 3, 4).reshape(n, h1, 8)  # (channel, kh, kw)
+        return F.leaky_relu(conv_linear(patches, self.conv2Da), self.config.negative_slope)
+
+    def pair_conv(self, h, conv: nn.Conv2d, rows_out: int):
+        """conv 2x1/s2 on a channels-last map (n, H, C) -> (n, rows_out, C_out)."""
+        return F.leaky_relu(conv_linear(row_pairs(h, rows_out), conv), self.config.negative_slope)
+
+    def head(self, h):
+        """The 1x1 conv on the last one-row map (n, 1, 256) -> future steps (n, T_out, 2)."""
+        out = conv_linear(h[:, 0], self.conv2Dd) * self.config.residual_scale
+        if self.config.output_activation:
+            out = F.leaky_relu(out, self.config.negative_slope)
+        return out.reshape(-1, self.config.t_out, 2)
+
+    def from_frame(self, offsets, undo, positions):
+        """Future offsets from the last observed position (network frame) -> absolute positions."""
+        if undo is None:
+            return positions[:, -1:] + offsets
+        last, axes = undo
+        if axes is not None:  # the inverse of the (scaled) rotation: axes / |axes|^2
+            u, left = axes
+            inv = 1.0 / u.square().sum(-1, keepdim=True)
+            offsets = (offsets[..., :1] * u[:, None] + offsets[..., 1:] * left[:, None]) * inv[:, None]
+        return last + offsets
+
+    def forward(self, positions, frame_index=None, n_frames: int | None = None, neighbours=None):
         """positions (n, T_in, 2) absolute, oldest first -> absolute future positions (n, T_out, 2).
 
-        frame_index (n,) long assigns subjects to frames when a batch holds several (n_frames of them).
+        frame_index (n,) long assigns subjects to frames when a batch holds several (n_frames of them);
+        neighbours (n, K) long, -1 padded, the lists of a model with a radius (computed when not given).
         """
+        _, h2, h3 = conv_rows(self.config.t_in)
+        if neighbours is None:
+            neighbours = self.neighbour_lists(positions, frame_index)
         x, undo = self.to_frame(positions)
         disp = step_displacements(x)
-        extra = self.interaction_term(positions, frame_index, n_frames)
-        steps = self.steps(x, disp, frame_index, n_frames, extra)
+        extra = self.interaction_term(positions, frame_index, n_frames, neighbours)
+        g = self.encode(x, disp, frame_index, n_frames, extra, neighbours)
+        h = self.cbam1(self.first_conv(disp, g))
+        h = self.cbam2(self.pair_conv(h, self.conv2Db, h2))
+        h = self.cbam3(self.pair_conv(h, self.conv2Dc, h3))
+        steps = self.head(h)
         if self.config.cv_residual:
             steps = steps + disp[:, -1:]
         return self.from_frame(steps.cumsum(1), undo, positions)

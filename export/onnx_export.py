@@ -1,24 +1,33 @@
 """Export a Pishgu module to the ONNX contract: positions (n, T_in, 2) -> future (n, T_out, 2), absolute.
 
-The graph is written by hand, channels-last, instead of traced: every feature map after the first
-convolution is one column wide, so each stride-2 convolution is one matrix product over pairs of
-rows, the 7x7 spatial attention is a banded H x H matrix (BatchNorm folded in), and the frame
-transform, displacements and cumulative sum are small fixed products. Same function as the torch
-module (checked by `compare`), a few times faster in onnxruntime than a traced NCHW export.
+The graph is written by hand, one function per block of `Pishgu.forward` (export/model.py), in the
+same order and under the same names: `to_frame`, `interaction_term`, `encode`, `first_conv`, `cbam`,
+`pair_conv`, `head`; `blocks` chains them and `tests/test_onnx.py` checks each block's output against
+its torch method. A model change is one edit in model.py and the matching edit here.
+
+Channels-last like the module; on top of it, what the graph folds: every consumer of the frame
+change is linear, so it folds into their weights; the steps and the GIN's activation share the first
+conv's patch product; CBAM's spatial attention is a banded matrix with BatchNorm folded in; the
+cumulative sum, the constant-velocity residual and the last position are fixed products. A traced
+`torch.onnx.export` of the same module is slower in onnxruntime (`benchmarks/README.md`).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import onnx
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from pishgu_edge.card import INPUT_NAME, OUTPUT_NAME, ModelSpec
+from pishgu_edge.card import INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
+from pishgu_edge.neighbours import neighbour_lists, neighbour_offsets
 
-from .model import CBAM, Pishgu, conv_rows
+from .model import CBAM, INTERACTION_TINY, Pishgu, PishguConfig, conv_rows
 
 OPSET = 18
 
@@ -80,12 +89,7 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().double().numpy()
 
 
-def _leaky_pm(slope: float) -> float:
-    """leaky(a) - leaky(-a) = (1 + slope) a: a linear value survives a leaky ReLU as two columns."""
-    return 1.0 + slope
-
-
-def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int):
+def cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int):
     """CBAM on a channels-last map x (n * rows, channels); returns (n * keep_rows, channels), or for
     one row the channel-gated map (n, C) and the spatial gate (n, 1) apart.
 
@@ -133,15 +137,93 @@ def _cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: in
     return g.reshape(out, [-1, channels])
 
 
-def _conv_pairs(g: _Graph, x: str, conv: torch.nn.Conv2d, leaky: float) -> str:
-    """A (2, 1) stride-2 conv on a channels-last map (n * 2 rows_out, c_in): one product over row pairs."""
-    c_in = conv.weight.shape[1]
-    weight = _np(conv.weight)[:, :, :, 0].transpose(2, 1, 0).reshape(2 * c_in, -1)  # (kh, c_in) x c_out
-    return g.gemm(g.reshape(x, [-1, 2 * c_in]), weight, _np(conv.bias), act="LeakyRelu", alpha=leaky)
+@dataclass
+class FrameView:
+    """The graph's form of `Pishgu.to_frame`: the coordinates the network sees are `src @ pre`.
+
+    Every consumer of those coordinates is linear, so `pre` (a constant) is folded into its weights
+    and only the heading frame computes anything (`axes`: each subject's unit heading, (n, 2)).
+    """
+
+    flat: str  # the input, (n, 2 T_in): x0, y0, x1, y1, ...
+    src: str
+    pre: np.ndarray
+    axes: Optional[str]  # unit heading (n, 2)
+    neighbours: Optional["NeighbourView"] = None
+    axes_out: Optional[str] = None  # offsets (network frame) -> world: the axes times the frame's scale
 
 
-def _interaction(g: _Graph, model: Pishgu, x_flat: str, axes: str, patch_extra: np.ndarray) -> str:
-    """Pishgu.interaction_term, dense over the frame, mapped onto the first conv's patches: (n, 12 h1).
+@dataclass
+class NeighbourView:
+    """The `neighbours` input of a model with a radius: gather indices and a validity mask."""
+
+    index: str  # (n, K) int64, padding (-1) replaced by 0
+    valid: str  # (n, K, 1) float: 1 for a real neighbour
+
+
+def neighbour_view(g: _Graph) -> NeighbourView:
+    valid = g.op("Unsqueeze", g.op("Cast", g.op("GreaterOrEqual", NEIGHBOURS_NAME, g.const(np.array(0))),
+                                   to=TensorProto.FLOAT), g.const([1]))  # (n, 1, K)
+    return NeighbourView(g.op("Max", NEIGHBOURS_NAME, g.const(np.array(0))), valid)
+
+
+def neighbour_sum(g: _Graph, x: str, nb: NeighbourView) -> str:
+    """sum over each subject's neighbours of the rows of x (n, d) -> (n, d): a gather, then one batched
+    product (n, 1, K) x (n, K, d) with the validity mask, which masks and sums in one pass."""
+    return g.op("Squeeze", g.op("MatMul", nb.valid, g.op("Gather", x, nb.index, axis=0)), g.const([1]))
+
+
+def _track_maps(t: int, t_out: int) -> dict:
+    """Fixed linear maps on a flattened track (2 T_in values) and on flattened future steps."""
+    eye = np.eye(2 * t)
+    last = np.zeros((2 * t, 2 * t))  # flat @ last: the last position at every step
+    swap = np.zeros((2 * t, 2 * t))  # (x, y) -> (y, -x) per step
+    diff = np.zeros((2 * t, 2 * t))  # step displacements, zero first step
+    for step in range(t):
+        last[2 * (t - 1):, 2 * step: 2 * step + 2] = np.eye(2)
+        swap[2 * step + 1, 2 * step], swap[2 * step, 2 * step + 1] = 1.0, -1.0
+        if step:
+            for k in range(2):
+                diff[2 * step + k, 2 * step + k], diff[2 * (step - 1) + k, 2 * step + k] = 1.0, -1.0
+    to_end = np.zeros((2 * t, 2 * t_out))  # flat @ to_end: the last observed position at every future step
+    for k in range(t_out):
+        to_end[2 * (t - 1):, 2 * k: 2 * k + 2] = np.eye(2)
+    return {"eye": eye, "last": last, "swap": swap, "diff": diff, "to_end": to_end}
+
+
+def to_frame(g: _Graph, model: Pishgu) -> FrameView:
+    """`Pishgu.to_frame`."""
+    c, t = model.config, model.config.t_in
+    maps = _track_maps(t, c.t_out)
+    eye, rel = maps["eye"], maps["eye"] - maps["last"]
+    flat = g.reshape(INPUT_NAME, [-1, 2 * t])
+    nb = neighbour_view(g) if c.neighbour_radius else None
+    if c.frame == "absolute":
+        return FrameView(flat, flat, eye, None, nb)
+    if c.frame == "last":
+        return FrameView(flat, flat, rel, None, nb)
+    # u = last step / |last step| (+x where still); local = (rel . u, rel . left) with left = (-uy, ux):
+    # local_x = rel_x ux + rel_y uy, local_y = rel_y ux - rel_x uy, i.e. rel * ux + (rel @ swap) * uy.
+    dv = np.zeros((2 * t, 2))
+    dv[2 * (t - 1):, :], dv[2 * (t - 2): 2 * (t - 1), :] = np.eye(2), -np.eye(2)
+    v = g.op("MatMul", flat, g.const(dv, "last_step"))  # (n, 2)
+    speed = g.op("Sqrt", g.op("ReduceSumSquare", v, g.const([1]), keepdims=1))
+    tiny = g.const(np.array(1e-6))
+    axes = g.op("Where", g.op("Greater", speed, tiny), g.op("Div", v, g.op("Max", speed, tiny)),
+                g.const(np.array([[1.0, 0.0]])))  # (n, 2): ux, uy
+    axes_in, axes_out = axes, axes
+    if c.speed_floor:  # the frame's unit is the subject's own last step (at least speed_floor)
+        scale = g.op("Max", speed, g.const(np.array(c.speed_floor)))
+        axes_in, axes_out = g.op("Div", axes, scale), g.op("Mul", axes, scale)
+    spread = np.zeros((2, 4 * t))
+    spread[0, : 2 * t], spread[1, 2 * t:] = 1.0, 1.0
+    both = g.op("MatMul", flat, g.const(np.concatenate([rel, rel @ maps["swap"]], 1), "rel"))  # (n, 4T)
+    src = g.op("Mul", both, g.op("MatMul", axes_in, g.const(spread, "spread")))
+    return FrameView(flat, src, np.concatenate([eye, eye]), axes, nb, axes_out)  # local = sum of the two halves
+
+
+def interaction_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> str:
+    """`Pishgu.interaction_term` dense over the frame, times the linear map `into` (folded into its last layer).
 
     phi's first layer on r_ij = R_i (pv_j - pv_i), pv = [last position / range, last step x scale] and
     R_i the rotation into i's heading frame, is linear, so it splits into a part of j seen along i's
@@ -151,10 +233,11 @@ def _interaction(g: _Graph, model: Pishgu, x_flat: str, axes: str, patch_extra: 
     the diagonal zeroed (1 - EyeLike); the sum over j is a batched (n, H, n) x (n, n, 1) product.
     n = 1 has no neighbour: a zero sum.
     """
-    from .model import INTERACTION_TINY
-
     c = model.config
+    if frame.neighbours is not None:
+        return _interaction_lists(g, model, frame, into)
     t, leaky, rng, hid = c.t_in, c.negative_slope, c.interaction_range, c.interaction
+    x_flat, axes = frame.flat, frame.axes
     sel = np.zeros((2 * t, 4))  # x_flat @ sel = pv
     sel[2 * (t - 1):, :2] = np.eye(2) / rng
     sel[2 * (t - 1):, 2:] = np.eye(2) * c.interaction_step_scale
@@ -189,113 +272,124 @@ def _interaction(g: _Graph, model: Pishgu, x_flat: str, axes: str, patch_extra: 
     agg = g.reshape(g.op("MatMul", phi, g.op("Unsqueeze", weight, g.const([2]))), [-1, hid])  # (n, H, 1)
     mid = g.gemm(agg, _np(model.inter_mid.weight).T, _np(model.inter_mid.bias), act="LeakyRelu", alpha=leaky)
     w_out, b_out = _np(model.inter_out.weight).T, _np(model.inter_out.bias)
-    return g.gemm(mid, w_out @ patch_extra, b_out @ patch_extra, name="inter_out")
+    return g.gemm(mid, w_out @ into, b_out @ into, name="inter_out")
 
 
-def build_graph(model: Pishgu) -> onnx.ModelProto:
-    """The channels-last ONNX graph of `model` (eval mode), without metadata."""
-    model = model.eval()
+def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> str:
+    """`interaction_term` over the neighbour lists: (n, K, .) tensors, linear in n."""
     c = model.config
-    t, leaky = c.t_in, c.negative_slope
-    h1, h2, h3 = conv_rows(t)
-    n_out = 2 * c.t_out
-    g = _Graph()
-    x_flat = g.reshape(INPUT_NAME, [-1, 2 * t])  # (n, 2T): x0, y0, x1, y1, ...
+    t, leaky, rng = c.t_in, c.negative_slope, c.interaction_range
+    nb = frame.neighbours
+    sel = np.zeros((2 * t, 2))  # flat @ sel = last step x scale
+    sel[2 * (t - 1):] = np.eye(2) * c.interaction_step_scale
+    sel[2 * (t - 2): 2 * (t - 1)] = -np.eye(2) * c.interaction_step_scale
+    step = g.op("MatMul", frame.flat, g.const(sel, "pair_step"))  # (n, 2)
+    d_step = g.op("Sub", g.op("Gather", step, nb.index, axis=0), g.op("Unsqueeze", step, g.const([1])))  # (n, K, 2)
+    # [offset / range, relative step] (n, K, 4): the offsets come in exact (runtime, float64), never from
+    # differences of absolute positions in float32
+    d = g.op("Concat", g.op("Mul", OFFSETS_NAME, g.const(np.array(1.0 / rng))), d_step, axis=2)
+    # Into i's heading frame: each 2-vector v -> v @ R_i^T, R_i^T = [[ux, -uy], [uy, ux]], one batched product.
+    to_rt = np.zeros((2, 4))
+    to_rt[0, 0] = to_rt[0, 3] = 1.0  # ux
+    to_rt[1, 2], to_rt[1, 1] = 1.0, -1.0  # uy, -uy
+    rt = g.reshape(g.op("MatMul", frame.axes, g.const(to_rt, "pair_rot")), [-1, 2, 2])  # (n, 2, 2)
+    local = g.op("Reshape", g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), g.const([0, -1, 4]))  # (n, K, 4)
+    phi = g.op("LeakyRelu", g.op("Add", g.op("MatMul", local, g.const(_np(model.inter_phi.weight).T, "phi_w")),
+                                 g.const(_np(model.inter_phi.bias), "phi_b")), alpha=leaky)  # (n, K, H)
+    dsq = g.op("ReduceSumSquare", OFFSETS_NAME, g.const([2]), keepdims=0)  # (n, K): |p_j - p_i|^2
+    dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY))))
+    weight = g.op("Mul", g.op("Unsqueeze", g.op("Exp", g.op("Mul", dist, g.const(np.array(-1.0 / rng)))),
+                              g.const([1])), nb.valid)  # (n, 1, K): exp(-d / range), 0 for padding
+    agg = g.op("Squeeze", g.op("MatMul", weight, phi), g.const([1]))  # (n, H): the weighted sum in one product
+    mid = g.gemm(agg, _np(model.inter_mid.weight).T, _np(model.inter_mid.bias), act="LeakyRelu", alpha=leaky)
+    w_out, b_out = _np(model.inter_out.weight).T, _np(model.inter_out.bias)
+    return g.gemm(mid, w_out @ into, b_out @ into, name="inter_out")
 
-    # Fixed linear maps on a flattened track (2T values).
-    eye = np.eye(2 * t)
-    last_sel = np.zeros((2 * t, 2 * t))  # x_flat @ last_sel: the last position at every step
-    for step in range(t):
-        last_sel[2 * (t - 1):, 2 * step: 2 * step + 2] = np.eye(2)
-    swap = np.zeros((2 * t, 2 * t))  # (x, y) -> (y, -x) per step
-    for step in range(t):
-        swap[2 * step + 1, 2 * step] = 1.0
-        swap[2 * step, 2 * step + 1] = -1.0
-    diff = np.zeros((2 * t, 2 * t))  # step displacements, zero first step
-    for step in range(1, t):
-        for k in range(2):
-            diff[2 * step + k, 2 * step + k] = 1.0
-            diff[2 * (step - 1) + k, 2 * step + k] = -1.0
-    to_end = np.zeros((2 * t, n_out))  # x_flat @ to_end: the last observed position at every future step
-    for k in range(c.t_out):
-        to_end[2 * (t - 1):, 2 * k: 2 * k + 2] = np.eye(2)
 
-    # The coordinates the network sees are `src @ pre`: every consumer is linear, so `pre` is folded
-    # into its weights and only the heading frame computes anything.
-    axes = None
-    if c.frame == "absolute":
-        src, pre = x_flat, eye
-    elif c.frame == "last":
-        src, pre = x_flat, eye - last_sel
-    else:
-        # u = last step / |last step| (+x where still); local = (rel . u, rel . left) with left = (-uy, ux):
-        # local_x = rel_x ux + rel_y uy, local_y = rel_y ux - rel_x uy, i.e. rel * ux + (rel @ swap) * uy.
-        dv = np.zeros((2 * t, 2))
-        dv[2 * (t - 1):, :], dv[2 * (t - 2): 2 * (t - 1), :] = np.eye(2), -np.eye(2)
-        v = g.op("MatMul", x_flat, g.const(dv, "last_step"))  # (n, 2)
-        speed = g.op("Sqrt", g.op("ReduceSumSquare", v, g.const([1]), keepdims=1))
-        tiny = g.const(np.array(1e-6))
-        axes = g.op("Where", g.op("Greater", speed, tiny), g.op("Div", v, g.op("Max", speed, tiny)),
-                    g.const(np.array([[1.0, 0.0]])))  # (n, 2): ux, uy
-        spread_in = np.zeros((2, 4 * t))
-        spread_in[0, : 2 * t], spread_in[1, 2 * t:] = 1.0, 1.0
-        rel = eye - last_sel
-        both = g.op("MatMul", x_flat, g.const(np.concatenate([rel, rel @ swap], 1), "rel"))  # (n, 4T)
-        src = g.op("Mul", both, g.op("MatMul", axes, g.const(spread_in, "spread")))
-        pre = np.concatenate([eye, eye])  # local = sum of the two halves
+def encode(g: _Graph, model: Pishgu, frame: FrameView) -> str:
+    """`Pishgu.encode` up to its last activation: (n, 4 T_in) = [MLP0 | MLP1] of the GIN.
 
-    # fc on [x, steps(x)] folds into one product.
+    `Pishgu.encode` = leaky(MLP0 + MLP1 (+ interaction)); `first_conv` adds and activates them, fused
+    into its patch product. fc on [x, steps(x)] is one product (the steps are a fixed map of x);
+    MLP0's and MLP1's first layers are one product, and MLP1 sees (frame sum - self), linear, so
+    z = f @ [W0, -W1] + (sum over the frame of f) @ [0, W1] + b.
+    """
+    c, t, leaky = model.config, model.config.t_in, model.config.negative_slope
+    diff = _track_maps(t, c.t_out)["diff"]
     w_fc = _np(model.fc.weight)
     w_eff = w_fc[:, : 2 * t].T + diff @ w_fc[:, 2 * t:].T
-    f = g.gemm(src, pre @ w_eff, _np(model.fc.bias), act="LeakyRelu", alpha=leaky)
-
-    # GIN: MLP0's and MLP1's first layers in one product; MLP1 sees (frame sum - self), linear, so
-    # z = f @ [W0, -W1] + (sum over the frame of f) @ [0, W1] + b.
+    f = g.gemm(frame.src, frame.pre @ w_eff, _np(model.fc.bias), act="LeakyRelu", alpha=leaky)
     gin = model.conv1
     w0, w1 = _np(gin.nn.l1.weight).T * (1 + _np(gin.eps)[0]), _np(gin.nn2.l1.weight).T
-    total = g.op("ReduceSum", f, g.const([0]), keepdims=1)  # (1, 8T)
-    shared = g.gemm(total, np.concatenate([np.zeros_like(w0), w1], 1),
-                    np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)]))
-    z = g.gemm(f, np.concatenate([w0, -w1], 1), c=shared, act="LeakyRelu", alpha=leaky)
+    biases = np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)])
+    if frame.neighbours is not None:  # MLP1 sees the sum over each subject's neighbour list
+        others = g.gemm(neighbour_sum(g, f, frame.neighbours), np.concatenate([np.zeros_like(w0), w1], 1), biases)
+        z = g.gemm(f, np.concatenate([w0, np.zeros_like(w1)], 1), c=others, act="LeakyRelu", alpha=leaky)
+    else:
+        total = g.op("ReduceSum", f, g.const([0]), keepdims=1)  # (1, 8T)
+        shared = g.gemm(total, np.concatenate([np.zeros_like(w0), w1], 1), biases)
+        z = g.gemm(f, np.concatenate([w0, -w1], 1), c=shared, act="LeakyRelu", alpha=leaky)
     d_hidden, d_out = w0.shape[1], gin.nn.l2.weight.shape[0]  # d_out = 2T
     block = np.zeros((2 * d_hidden, 2 * d_out))
     block[:d_hidden, :d_out] = _np(gin.nn.l2.weight).T
     block[d_hidden:, d_out:] = _np(gin.nn2.l2.weight).T
-    z = g.gemm(z, block, np.concatenate([_np(gin.nn.l2.bias), _np(gin.nn2.l2.bias)]), act="LeakyRelu",
-               alpha=leaky)  # (n, 4T): MLP0 | MLP1
+    return g.gemm(z, block, np.concatenate([_np(gin.nn.l2.bias), _np(gin.nn2.l2.bias)]), act="LeakyRelu",
+                  alpha=leaky)
 
-    # First conv (2x2, stride 2) on the map [steps, GIN] (2, T, 2): output row r sees flat entries
-    # 4r..4r+3 of both channels. One product builds every row's patch, 12 numbers: the steps twice
-    # (as s and -s, so that the shared leaky ReLU, there for the GIN sum, leaves them recoverable) and
-    # the GIN sum MLP0 + MLP1.
-    pm = _leaky_pm(leaky)
-    patch_src = np.zeros((pre.shape[0], 12 * h1))
+
+def first_conv(g: _Graph, model: Pishgu, frame: FrameView, z: str) -> str:
+    """`Pishgu.first_conv` (with `encode`'s sum and activation, and the interaction term): (n * h1, 64).
+
+    Output row r of the 2x2/s2 conv on the map [steps, GIN] (2, T, 2) sees flat entries 4r..4r+3 of both
+    channels. One product builds every row's patch, 12 numbers: the steps twice (as s and -s, so that the
+    shared leaky ReLU, there for the GIN sum, leaves them recoverable: leaky(s) - leaky(-s) = (1 + slope) s)
+    and the GIN sum MLP0 + MLP1 (+ the interaction term).
+    """
+    c, t, leaky = model.config, model.config.t_in, model.config.negative_slope
+    h1 = conv_rows(t)[0]
+    d_out = 2 * t
+    steps_map = frame.pre @ _track_maps(t, c.t_out)["diff"]
+    patch_src = np.zeros((frame.pre.shape[0], 12 * h1))
     patch_gin = np.zeros((2 * d_out, 12 * h1))
-    steps_map = pre @ diff
+    patch_extra = np.zeros((d_out, 12 * h1))
     for r in range(h1):
         for j in range(4):
             patch_src[:, 12 * r + j] = steps_map[:, 4 * r + j]
             patch_src[:, 12 * r + 4 + j] = -steps_map[:, 4 * r + j]
             patch_gin[4 * r + j, 12 * r + 8 + j] = patch_gin[d_out + 4 * r + j, 12 * r + 8 + j] = 1.0
-    patch_c = g.op("MatMul", src, g.const(patch_src, "patch_src"))
+            patch_extra[4 * r + j, 12 * r + 8 + j] = 1.0
+    patch_c = g.op("MatMul", frame.src, g.const(patch_src, "patch_src"))
     if c.interaction:  # the neighbour term joins the GIN sum (columns 12 r + 8 + j) before its activation
-        patch_extra = np.zeros((d_out, 12 * h1))
-        for r in range(h1):
-            for j in range(4):
-                patch_extra[4 * r + j, 12 * r + 8 + j] = 1.0
-        patch_c = g.op("Add", patch_c, _interaction(g, model, x_flat, axes, patch_extra))
+        patch_c = g.op("Add", patch_c, interaction_term(g, model, frame, patch_extra))
     patches = g.gemm(z, patch_gin, c=patch_c, act="LeakyRelu", alpha=leaky)  # (n, 12 h1)
+    pm = 1.0 + leaky
     w_a = _np(model.conv2Da.weight).reshape(64, 8).T  # (channel, kh, kw) x 64
     w_a = np.concatenate([w_a[:4] / pm, -w_a[:4] / pm, w_a[4:]])
-    m = g.gemm(g.reshape(patches, [-1, 12]), w_a, _np(model.conv2Da.bias), act="LeakyRelu", alpha=leaky)
-    m = _cbam(g, m, model.cbam1, h1, 64, 2 * h2)
-    m = _cbam(g, _conv_pairs(g, m, model.conv2Db, leaky), model.cbam2, h2, 128, 2 * h3)
-    m = _cbam(g, _conv_pairs(g, m, model.conv2Dc, leaky), model.cbam3, h3, 256, 1)  # (gated, gate)
+    return g.gemm(g.reshape(patches, [-1, 12]), w_a, _np(model.conv2Da.bias), act="LeakyRelu", alpha=leaky)
 
-    # 1x1 conv to 2 T_out steps, then the cumulative sum as an upper-triangular product (folded into
-    # the conv when there is no activation between them), the constant-velocity residual
-    # ((k + 1) * last step, linear in the input) and the last position (both folded into one product).
-    w_d, b_d = _np(model.conv2Dd.weight)[:, :, 0, 0].T, _np(model.conv2Dd.bias)
+
+def pair_conv(g: _Graph, x: str, conv: torch.nn.Conv2d, leaky: float) -> str:
+    """`Pishgu.pair_conv`: a (2, 1) stride-2 conv on a channels-last map (n * 2 rows_out, c_in), one product."""
+    c_in = conv.weight.shape[1]
+    weight = _np(conv.weight)[:, :, :, 0].transpose(2, 1, 0).reshape(2 * c_in, -1)  # (kh, c_in) x c_out
+    return g.gemm(g.reshape(x, [-1, 2 * c_in]), weight, _np(conv.bias), act="LeakyRelu", alpha=leaky)
+
+
+def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -> str:
+    """`Pishgu.head`, the constant-velocity residual, the cumulative sum and `Pishgu.from_frame`: (n, 2 T_out).
+
+    The 1x1 conv to 2 T_out steps, then the cumulative sum as an upper-triangular product (folded into
+    the conv when there is no activation between them), the constant-velocity residual ((k + 1) * last
+    step, linear in the input) and the last position (both folded into one product). The last spatial
+    gate is one number per subject, s: conv_d(gated * s) = s * (gated @ W) + b, so the scaling happens
+    on the 2 T_out outputs instead of the 256 channels.
+    """
+    c, t, leaky = model.config, model.config.t_in, model.config.negative_slope
+    n_out = 2 * c.t_out
+    maps = _track_maps(t, c.t_out)
+    src, pre, x_flat, to_end = frame.src, frame.pre, frame.flat, maps["to_end"]
+    scale = c.residual_scale  # shrinkage towards constant velocity, folded into the 1x1 conv
+    w_d, b_d = _np(model.conv2Dd.weight)[:, :, 0, 0].T * scale, _np(model.conv2Dd.bias) * scale
     cumsum = np.zeros((n_out, n_out))
     for i in range(n_out):
         cumsum[i, i % 2::2][i // 2:] = 1.0
@@ -304,50 +398,90 @@ def build_graph(model: Pishgu) -> onnx.ModelProto:
         for k in range(c.t_out):
             ramp[2 * (t - 1): 2 * t, 2 * k: 2 * k + 2] += (k + 1) * np.eye(2)
             ramp[2 * (t - 2): 2 * (t - 1), 2 * k: 2 * k + 2] -= (k + 1) * np.eye(2)
-    # The last spatial gate is one number per subject, s: conv_d(gated * s) = s * (gated @ W) + b, so
-    # the scaling happens on the 2 T_out outputs instead of the 256 channels.
-    gated, spatial = m
     if c.output_activation:
         scaled = g.op("Mul", g.op("MatMul", gated, g.const(w_d, "conv_d")), spatial)
         steps = g.op("LeakyRelu", g.op("Add", scaled, g.const(b_d, "conv_d_b")), alpha=leaky)
     else:  # the cumulative sum folds into the conv
         offsets = g.op("Mul", g.op("MatMul", gated, g.const(w_d @ cumsum, "conv_d")), spatial)
         b_off = b_d @ cumsum
-    if axes is None:  # offsets are in world axes: future = offsets + last position (src is x_flat)
+    if frame.axes is None:  # offsets are in world axes: future = offsets + last position (src is x_flat)
         if c.output_activation:
-            future = g.gemm(steps, cumsum, c=g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end")))
-        else:
-            future = g.op("Add", offsets, g.gemm(x_flat, pre @ ramp + to_end, b_off, name="to_end"))
+            return g.gemm(steps, cumsum, c=g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end")))
+        return g.op("Add", offsets, g.gemm(x_flat, pre @ ramp + to_end, b_off, name="to_end"))
+    if c.output_activation:
+        offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
+        if c.cv_residual:
+            offsets = g.op("Add", offsets, g.op("MatMul", src, g.const(pre @ ramp, "cv")))
+    elif c.cv_residual:
+        offsets = g.op("Add", offsets, g.gemm(src, pre @ ramp, b_off, name="cv"))
     else:
-        if c.output_activation:
-            offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
-            if c.cv_residual:
-                offsets = g.op("Add", offsets, g.op("MatMul", src, g.const(pre @ ramp, "cv")))
-        elif c.cv_residual:
-            offsets = g.op("Add", offsets, g.gemm(src, pre @ ramp, b_off, name="cv"))
-        else:
-            offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))
-        # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy + last position.
-        swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
-        for k in range(c.t_out):
-            swap_out[2 * k + 1, 2 * k] = -1.0
-            swap_out[2 * k, 2 * k + 1] = 1.0
-        spread_out = np.zeros((2, 2 * n_out))
-        spread_out[0, :n_out], spread_out[1, n_out:] = 1.0, 1.0
-        rotated = g.op("Mul", g.op("MatMul", offsets, g.const(np.concatenate([np.eye(n_out), swap_out], 1), "rot")),
-                       g.op("MatMul", axes, g.const(spread_out, "spread")))  # (n, 2 n_out)
-        future = g.gemm(rotated, np.concatenate([np.eye(n_out), np.eye(n_out)]),
-                        c=g.op("MatMul", x_flat, g.const(to_end, "to_end")))
-    g.nodes.append(helper.make_node("Reshape", [future, g.const([-1, c.t_out, 2])], [OUTPUT_NAME], name="future"))
+        offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))
+    # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy + last position.
+    swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
+    for k in range(c.t_out):
+        swap_out[2 * k + 1, 2 * k] = -1.0
+        swap_out[2 * k, 2 * k + 1] = 1.0
+    spread_out = np.zeros((2, 2 * n_out))
+    spread_out[0, :n_out], spread_out[1, n_out:] = 1.0, 1.0
+    rotated = g.op("Mul", g.op("MatMul", offsets, g.const(np.concatenate([np.eye(n_out), swap_out], 1), "rot")),
+                   g.op("MatMul", frame.axes_out, g.const(spread_out, "spread")))  # (n, 2 n_out)
+    return g.gemm(rotated, np.concatenate([np.eye(n_out), np.eye(n_out)]),
+                  c=g.op("MatMul", x_flat, g.const(to_end, "to_end")))
 
+
+def _model(g: _Graph, config: PishguConfig, outputs: dict) -> onnx.ModelProto:
+    """A model of the nodes in `g` with input `positions` and the named float outputs {name: tensor}."""
+    shapes = {OUTPUT_NAME: ["n", config.t_out, 2]}
+    for name, tensor in outputs.items():
+        if tensor != name:
+            g.nodes.append(helper.make_node("Identity", [tensor], [name], name=f"out_{name}"))
+    inputs = [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["n", config.t_in, 2])]
+    if config.neighbour_radius:
+        inputs.append(helper.make_tensor_value_info(NEIGHBOURS_NAME, TensorProto.INT64, ["n", config.max_neighbours]))
+        if config.interaction:
+            inputs.append(helper.make_tensor_value_info(OFFSETS_NAME, TensorProto.FLOAT,
+                                                        ["n", config.max_neighbours, 2]))
     graph = helper.make_graph(
-        g.nodes, f"pishgu_{c.frame}_{c.t_in}_{c.t_out}",
-        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["n", c.t_in, 2])],
-        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["n", c.t_out, 2])],
+        g.nodes, f"pishgu_{config.frame}_{config.t_in}_{config.t_out}", inputs,
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, shapes.get(name)) for name in outputs],
         g.inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="pishgu-edge")
     proto.ir_version = 8  # readable by onnxruntime >= 1.14
     return proto
+
+
+def blocks(model: Pishgu) -> tuple[_Graph, dict]:
+    """Every block of `Pishgu.forward` in order; returns the graph and each block's output tensor."""
+    model = model.eval()
+    c = model.config
+    _, h2, h3 = conv_rows(c.t_in)
+    leaky = c.negative_slope
+    g = _Graph()
+    out = {"frame": to_frame(g, model)}
+    out["encode"] = encode(g, model, out["frame"])
+    out["first_conv"] = first_conv(g, model, out["frame"], out["encode"])
+    out["cbam1"] = cbam(g, out["first_conv"], model.cbam1, conv_rows(c.t_in)[0], 64, 2 * h2)
+    out["conv2"] = pair_conv(g, out["cbam1"], model.conv2Db, leaky)
+    out["cbam2"] = cbam(g, out["conv2"], model.cbam2, h2, 128, 2 * h3)
+    out["conv3"] = pair_conv(g, out["cbam2"], model.conv2Dc, leaky)
+    out["cbam3"] = cbam(g, out["conv3"], model.cbam3, h3, 256, 1)  # (gated, gate)
+    out["future"] = head(g, model, out["frame"], *out["cbam3"])
+    return g, out
+
+
+def build_graph(model: Pishgu) -> onnx.ModelProto:
+    """The channels-last ONNX graph of `model` (eval mode), without metadata."""
+    g, out = blocks(model)
+    g.nodes.append(helper.make_node("Reshape", [out["future"], g.const([-1, model.config.t_out, 2])],
+                                    [OUTPUT_NAME], name="future"))
+    return _model(g, model.config, {OUTPUT_NAME: OUTPUT_NAME})
+
+
+def graph_card(config: PishguConfig, spec: ModelSpec) -> ModelSpec:
+    """`spec` with the facts the graph fixes (locality radius and list length, translation invariance)."""
+    return dataclasses.replace(spec, neighbour_radius=config.neighbour_radius,
+                               max_neighbours=config.max_neighbours if config.neighbour_radius else 0,
+                               translation_invariant=config.frame != "absolute")
 
 
 def attach_card(proto: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
@@ -357,6 +491,17 @@ def attach_card(proto: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
         entry.key, entry.value = key, value
     proto.doc_string = spec.summary()
     return proto
+
+
+def graph_inputs(config: PishguConfig, positions: np.ndarray) -> dict:
+    """The graph's inputs for one frame: positions, and the neighbour lists where the model has a radius."""
+    feed = {INPUT_NAME: positions}
+    if config.neighbour_radius:
+        lists = neighbour_lists(positions[:, -1], config.neighbour_radius, config.max_neighbours)
+        feed[NEIGHBOURS_NAME] = lists
+        if config.interaction:
+            feed[OFFSETS_NAME] = neighbour_offsets(positions[:, -1], lists)
+    return feed
 
 
 def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248, 1024), seed: int = 0,
@@ -380,10 +525,12 @@ def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248,
         start = rng.normal(0, scale, (n, 1, 2))
         walk = np.cumsum(rng.normal(0, 0.1 * scale, (n, t, 2)), axis=1)
         positions = (start + walk).astype(np.float32)
+        feed = graph_inputs(model.config, positions)
+        lists = torch.from_numpy(feed[NEIGHBOURS_NAME]) if NEIGHBOURS_NAME in feed else None
         with torch.no_grad():
-            expected = model(torch.from_numpy(positions)).numpy()
-            reference = exact(torch.from_numpy(positions).double()).numpy()
-        got = session.run([OUTPUT_NAME], {INPUT_NAME: positions})[0]
+            expected = model(torch.from_numpy(positions), neighbours=lists).numpy()
+            reference = exact(torch.from_numpy(positions).double(), neighbours=lists).numpy()
+        got = session.run([OUTPUT_NAME], feed)[0]
         if got.shape != expected.shape:
             raise AssertionError(f"n={n}: onnx gives {got.shape}, torch {expected.shape}")
         err = float(np.abs(got - expected).max())
@@ -398,8 +545,12 @@ def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248,
 
 def export(model: Pishgu, spec: ModelSpec, path: str | Path, check_sizes=(1, 2, 3, 17, 158, 248, 1024),
            tolerance: float = 1e-4) -> dict:
-    """Build, attach the card, run the full checker, compare with torch, write `path`."""
-    proto = attach_card(build_graph(model), spec)
+    """Build, attach the card, run the full checker, compare with torch, write `path`.
+
+    The card's graph facts (locality radius and list length, translation invariance) are set from the
+    model's config, so a card cannot disagree with its graph.
+    """
+    proto = attach_card(build_graph(model), graph_card(model.config, spec))
     onnx.checker.check_model(proto, full_check=True)
     diff = compare(model, proto, check_sizes)
     if diff["rel"] > tolerance and diff["rounding"] > 4.0:  # beyond float32 rounding of torch itself

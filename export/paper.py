@@ -26,7 +26,8 @@ COORDINATES = {
                "so it is only valid in that frame",
     "virat": "ActEV/VIRAT image pixels (high-angle camera), as in the authors' data; absolute coordinates",
     "ngsim": "NGSIM as preprocessed for CS-LSTM (local road frame); 10 Hz, 1.5 s -> 2.5 s; useless in any other "
-             "frame (ADE 16.7 m on CommonRoad US-101)",
+             "frame (on CommonRoad US-101: ADE 16.7 m over all 27 scenarios, 6,136 windows; 13.8 m on the 5 test "
+             "scenarios, 1,208 windows)",
 }
 
 

@@ -4,13 +4,15 @@ Seeded and reproducible (one seed -> one result on a given machine and thread co
 with loss and validation ADE, best-on-validation checkpointing, resumable (``--resume`` picks up
 ``last.pt`` of the run folder: model, optimizer, scheduler, RNG, epoch, history), and at the end
 the best-validation checkpoint is exported to ONNX with a model card whose ``metrics`` hold the
-validation and test ADE/FDE measured through the exported file in onnxruntime, one call per scene.
+validation and test ADE/FDE measured through the exported file by ``Predictor`` and
+``pishgu_edge.evaluate`` (one call per scene, exactly as ``pishgu-edge eval`` scores it).
 
 Validation is the split's ``val/`` folder for ETH/UCY and the validation scenarios for US-101;
-test numbers are measured and reported, never used to choose anything.
+test numbers are measured and reported, never used to choose anything. Data and run folders are
+flags, relative to the working directory (defaults ``../shared/data`` and ``runs/``).
 
 Python API (used by the tests): :class:`TrainOptions`, :func:`fit`, :func:`export_model`,
-:func:`onnx_scores`, :func:`load_data`.
+:func:`load_data`.
 """
 from __future__ import annotations
 
@@ -21,7 +23,8 @@ import math
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -29,81 +32,81 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pishgu_edge.card import INPUT_NAME, OUTPUT_NAME, ModelSpec
-from pishgu_edge.datasets import Windows, sgan_windows, us101_windows
-from pishgu_edge.domains import ETH_UCY_SPLITS, Domain, get_domain
-from pishgu_edge.metrics import ade, constant_velocity, fde, rmse_at
+from pishgu_edge.card import ModelSpec
+from pishgu_edge.datasets import Windows, concat_windows, sgan_windows, us101_windows, vehicle_windows
+from pishgu_edge.domains import ETH_UCY_SPLITS, EXTRA_PEDESTRIAN_SETS, EXTRA_VEHICLE_SETS, Domain, get_domain
+from pishgu_edge.evaluate import cv_predict_fn, evaluate, score
+from pishgu_edge.predictor import Predictor
 
 from .data import Augment, SceneBatcher
-from .model import FRAMES, Pishgu, PishguConfig, conv_rows, count_parameters, step_displacements
+from .model import Pishgu, PishguConfig, count_parameters
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data"
+DEFAULT_DATA = Path("../shared/data")  # relative to the working directory: run from the checkout
+DEFAULT_RUNS = Path("runs")
 US101_CSV = "ngsim_us101_commonroad/us101_scenarios.csv"
 LOSSES = ("l2", "l2sum", "mse", "smoothl1")
 SCHEDULES = ("none", "cosine", "onecycle", "step")
 MAX_PARAMETERS = 150_000
+VEHICLE_ROADS = ("us101",) + EXTRA_VEHICLE_SETS  # what the general vehicle model's LODO holds out
 # Per-domain defaults of the CLI (the shipped recipe): US-101 has ~10x fewer scenes per epoch.
 DOMAIN_DEFAULTS = {"eth_ucy": {"epochs": 60, "batch_scenes": 64},
-                   "us101": {"epochs": 100, "batch_scenes": 8}}
+                   "us101": {"epochs": 100, "batch_scenes": 8},
+                   "pedestrian": {"epochs": 60, "batch_scenes": 64},
+                   "vehicle": {"epochs": 100, "batch_scenes": 8}}
 
 
 # --------------------------------------------------------------------------------------------
-# Options
+# Options: one frozen dataclass holding the model's config; the CLI flags are generated from both
 # --------------------------------------------------------------------------------------------
-@dataclass
+def _help(text: str, **extra) -> dict:
+    return {"help": text, **extra}
+
+
+@dataclass(frozen=True)
 class TrainOptions:
-    epochs: int = 60
-    lr: float = 3e-3
-    batch_scenes: int = 64
-    seed: int = 0
-    frame: str = "heading"
-    cv_residual: bool = True
-    output_activation: bool = False
-    augment: str = "rotate,reflect"  # comma list of rotate, reflect; or "none"
-    aug_scale: float = 0.0
-    aug_translate: float = 0.0
-    aug_noise: float = 0.0
-    loss: str = "l2"
-    huber_beta: float = 0.1
-    weight_decay: float = 0.0
-    schedule: str = "cosine"
-    warmup_epochs: int = 0
-    clip: float = 1.0
-    ema: float = 0.0  # exponential moving average of weights (0 = off); validated and exported
-    threads: int = 1
-    interaction: int = 0  # neighbour-interaction hidden width (0 = off); needs frame heading
-    interaction_range: float = 10.0
-    interaction_step_scale: float = 1.0
+    # The network (t_in and t_out are replaced by the domain's); its fields are flags too (--frame, ...).
+    model: PishguConfig = field(default_factory=PishguConfig.edge)
+    epochs: int = field(default=60, metadata=_help("passes over the training scenes", per_domain=True))
+    lr: float = field(default=3e-3, metadata=_help("peak learning rate (AdamW)"))
+    batch_scenes: int = field(default=64, metadata=_help("scenes per step", per_domain=True))
+    seed: int = field(default=0, metadata=_help("seed of initialisation, shuffling and augmentation"))
+    augment: str = field(default="rotate,reflect", metadata=_help(
+        "scene-level augmentation: comma list of rotate, reflect, or none"))
+    aug_scale: float = field(default=0.0, metadata=_help("random scale 1 +- S"))
+    aug_translate: float = field(default=0.0, metadata=_help("random shift sigma"))
+    aug_noise: float = field(default=0.0, metadata=_help("input noise sigma"))
+    loss: str = field(default="l2", metadata=_help(
+        "l2: mean L2 displacement (ADE); l2sum: summed over steps; mse; smoothl1", choices=LOSSES))
+    huber_beta: float = field(default=0.1, metadata=_help("beta of smoothl1"))
+    weight_decay: float = field(default=0.0, metadata=_help("AdamW decoupled decay"))
+    schedule: str = field(default="cosine", metadata=_help("learning-rate schedule", choices=SCHEDULES))
+    warmup_epochs: int = field(default=0, metadata=_help("linear warm-up epochs"))
+    clip: float = field(default=1.0, metadata=_help("gradient norm clip (0 = off)"))
+    ema: float = field(default=0.0, metadata=_help(
+        "exponential moving average of weights per step (0 = off); validated and exported"))
+    threads: int = field(default=1, metadata=_help("torch threads", reproduce=False))
+
+    def __post_init__(self):
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if self.epochs < 1 or self.batch_scenes < 1 or not self.lr > 0 or self.threads < 1:
+            raise ValueError("epochs, batch_scenes and threads must be >= 1 and lr > 0")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        self.augmenter()
 
     def model_config(self, t_in: int, t_out: int) -> PishguConfig:
-        return PishguConfig(t_in=t_in, t_out=t_out, frame=self.frame, cv_residual=self.cv_residual,
-                            output_activation=self.output_activation, interaction=self.interaction,
-                            interaction_range=self.interaction_range,
-                            interaction_step_scale=self.interaction_step_scale)
+        return replace(self.model, t_in=t_in, t_out=t_out)
 
     def augmenter(self) -> Augment:
         parts = {p.strip() for p in self.augment.split(",") if p.strip()} - {"none"}
         unknown = parts - {"rotate", "reflect"}
         if unknown:
-            raise ValueError(f"--augment: unknown part(s) {sorted(unknown)}; use rotate, reflect or none")
+            raise ValueError(f"augment: unknown part(s) {sorted(unknown)}; use rotate, reflect or none")
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise)
-
-    def check(self) -> None:
-        if self.frame not in FRAMES:
-            raise ValueError(f"frame must be one of {FRAMES}")
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}")
-        if self.epochs < 1 or self.batch_scenes < 1 or not self.lr > 0:
-            raise ValueError("epochs and batch_scenes must be >= 1 and lr > 0")
-        if self.interaction < 0 or not self.interaction_range > 0:
-            raise ValueError("--interaction must be >= 0 and --interaction-range > 0")
-        if self.interaction and self.frame != "heading":
-            raise ValueError("--interaction needs --frame heading")
-        self.augmenter()
 
 
 # --------------------------------------------------------------------------------------------
@@ -117,9 +120,30 @@ def subsample_scenes(w: Windows, max_scenes: Optional[int]) -> Windows:
     return w.take_scenes(idx)
 
 
+def eth_ucy_files(data_root: Path, part: str) -> List[Path]:
+    """Every distinct ETH/UCY scene file of `part` ("train" or "val": `<scene>_train.txt`, all five scenes)."""
+    seen: Dict[str, Path] = {}
+    for split in ETH_UCY_SPLITS:
+        for f in sorted((data_root / "eth_ucy" / split / part).glob("*.txt")):
+            seen.setdefault(f.name, f)
+    if not seen:
+        raise ValueError(f"no ETH/UCY {part} files under {data_root / 'eth_ucy'}")
+    return [seen[k] for k in sorted(seen)]
+
+
+def _sgan_union(paths: List[Path], dom: Domain) -> Windows:
+    return concat_windows([sgan_windows(p, dom.t_in, dom.t_out) for p in paths])
+
+
 def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
               max_scenes: Optional[int] = None) -> Tuple[Domain, Dict[str, Windows], str]:
-    """(Domain, {"train", "val", "test": Windows}, description of the data)."""
+    """(Domain, {"train", "val", "test": Windows}, description of the data).
+
+    ``pedestrian``: the general model. Train on every ETH/UCY scene's ``_train`` file plus the extra
+    pedestrian sets, select the epoch on the ETH/UCY ``_val`` files; ``split`` names an extra set to
+    hold out (leave-one-data-set-out: it is then the test set and absent from training), or None
+    (``all``) to train on everything, with the ETH/UCY ``_val`` files as the only test of record.
+    """
     data_root = Path(data_root)
     if domain == "eth_ucy":
         if split not in ETH_UCY_SPLITS:
@@ -137,97 +161,53 @@ def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
         desc = ("NGSIM US-101 as converted by CommonRoad (us101_scenarios.csv), split by scenario: "
                 "18 train, 4 val (US101-6/18/25/29), 5 test (US101-4/10/13/21/27) scenarios; "
                 "15 -> 25 steps at 10 Hz, windows every 5 steps")
+    elif domain == "pedestrian":
+        if split not in (None, "all") + EXTRA_PEDESTRIAN_SETS:
+            raise ValueError(f"--split must be all or a held-out set of {EXTRA_PEDESTRIAN_SETS}, got {split!r}")
+        dom = get_domain("pedestrian")
+        held = None if split in (None, "all") else split
+        extra = [data_root / "extra" / "pedestrian" / s for s in EXTRA_PEDESTRIAN_SETS if s != held]
+        sets = {"train": _sgan_union(eth_ucy_files(data_root, "train") + extra, dom),
+                "val": _sgan_union(eth_ucy_files(data_root, "val"), dom)}
+        if held:  # with nothing held out there is no test of record: its transfer is what LODO measured
+            sets["test"] = sgan_windows(data_root / "extra" / "pedestrian" / held, dom.t_in, dom.t_out)
+        desc = ("general pedestrian model: train on every ETH/UCY scene's _train file + extra/pedestrian/"
+                f"{{{','.join(s for s in EXTRA_PEDESTRIAN_SETS if s != held)}}}, select on the ETH/UCY _val files"
+                + (f", test on the held-out data set extra/pedestrian/{held}" if held else ""))
+    elif domain == "vehicle":
+        if split not in (None, "all") + VEHICLE_ROADS:
+            raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
+        dom = get_domain("vehicle")
+        held = None if split in (None, "all") else split
+        parts = {"train": [], "val": []}
+        csv = data_root / US101_CSV
+        if held != "us101":
+            parts["train"].append(us101_windows(csv, split="train", t_in=dom.t_in, t_out=dom.t_out))
+            parts["val"].append(us101_windows(csv, split="val", t_in=dom.t_in, t_out=dom.t_out))
+        for road in EXTRA_VEHICLE_SETS:
+            if road == held:
+                continue
+            files = sorted((data_root / "extra" / "vehicle" / road).glob("*.csv"))
+            for f in files:  # each arterial's last scene validates
+                parts["val" if f == files[-1] else "train"].append(vehicle_windows(f, dom.t_in, dom.t_out))
+        sets = {k: concat_windows(v) for k, v in parts.items()}
+        if held == "us101":  # the unseen road: US-101's train and val scenarios (its test split stays unseen)
+            sets["test"] = concat_windows([us101_windows(csv, split=p, t_in=dom.t_in, t_out=dom.t_out)
+                                           for p in ("train", "val")])
+        elif held:
+            sets["test"] = vehicle_windows(data_root / "extra" / "vehicle" / held, dom.t_in, dom.t_out)
+        else:
+            sets["test"] = us101_windows(csv, split="test", t_in=dom.t_in, t_out=dom.t_out)
+        desc = ("general vehicle model: train on " + " + ".join(
+            ([] if held == "us101" else ["US-101 train scenarios"]) + [f"extra/vehicle/{r} (all but its last scene)"
+                                                                       for r in EXTRA_VEHICLE_SETS if r != held])
+            + ", select on " + " + ".join(([] if held == "us101" else ["US-101 val scenarios"])
+                                          + [f"the last scene of {r}" for r in EXTRA_VEHICLE_SETS if r != held])
+            + (f", test on the held-out road {held}" if held else ", test on the US-101 test scenarios"))
     else:
-        raise ValueError(f"domain must be eth_ucy or us101, got {domain!r}")
+        raise ValueError(f"domain must be eth_ucy, us101, pedestrian or vehicle, got {domain!r}")
     sets = {k: subsample_scenes(v, max_scenes) for k, v in sets.items()}
     return dom, sets, desc
-
-
-# --------------------------------------------------------------------------------------------
-# Fast training forward: the same function and parameters as Pishgu.forward, channels-last
-# --------------------------------------------------------------------------------------------
-# Every feature map after the first convolution is one column wide, so each stride-2 convolution
-# is a matrix product over pairs of rows and the 7x7 spatial attention a banded H x H product
-# (the same observation export/onnx_export.py builds its graph on). On this CPU the tiny NCHW
-# convolutions' backward dominates a step; this path is several times faster. `fit` checks it
-# against the module's own forward before training.
-def _pairs(h: torch.Tensor, conv: torch.nn.Conv2d, rows_out: int) -> torch.Tensor:
-    """Stride-2 (2 x 1) convolution on a channels-last map h (n, H, C) -> (n, rows_out, C_out)."""
-    n, _, c = h.shape
-    x = h[:, :2 * rows_out].reshape(n, rows_out, 2, c).transpose(2, 3).reshape(n, rows_out, 2 * c)
-    return F.linear(x, conv.weight.reshape(conv.out_channels, -1), conv.bias)
-
-
-def _cbam_fast(h: torch.Tensor, cbam) -> torch.Tensor:
-    """CBAM on a channels-last map h (n, H, C) with one column."""
-    mlp = cbam.ChannelGate.mlp
-    gate = mlp(h.mean(1)) + mlp(h.amax(1))
-    h = h * torch.sigmoid(gate)[:, None, :]
-    sp = cbam.SpatialGate.spatial
-    n, rows, _ = h.shape
-    pooled = torch.cat([h.amax(2), h.mean(2)], 1)  # (n, 2H): [max rows..., mean rows...]
-    k = sp.conv.weight[0, :, :, 3]  # (2, 7): the only column a one-column map meets
-    j = torch.arange(rows)
-    off = j[:, None] - j[None, :] + 3  # input row j, output row h -> kernel row j - h + 3
-    band = (off >= 0) & (off <= 6)
-    a = k[:, off.clamp(0, 6)] * band.to(k.dtype)  # (2, H_in, H_out)
-    s = (pooled @ a.reshape(2 * rows, rows)).reshape(n, 1, rows)
-    bn = sp.bn
-    s = F.batch_norm(s, bn.running_mean, bn.running_var, bn.weight, bn.bias,
-                     bn.training, bn.momentum, bn.eps)
-    if bn.training:
-        bn.num_batches_tracked.add_(1)
-    return h * torch.sigmoid(s.reshape(n, rows, 1))
-
-
-def fast_steps(model: Pishgu, x, disp, frame_index=None, n_frames=None, extra=None):
-    c, n, slope = model.config, x.shape[0], model.config.negative_slope
-    f = F.leaky_relu(model.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), slope)
-    g = model.conv1(f, frame_index, n_frames)
-    if extra is not None:  # the interaction term (Pishgu.interaction_term), as in Pishgu.steps
-        g = g + extra
-    g = F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
-    h1, h2, _ = conv_rows(c.t_in)
-    # conv2Da (2 x 2, stride 2) on channels [disp, g]: patch order (channel, row, column).
-    m = torch.stack([disp, g], 1)[:, :, :2 * h1].reshape(n, 2, h1, 2, 2).permute(0, 2, 1, 3, 4)
-    wa = model.conv2Da
-    h = F.linear(m.reshape(n, h1, 8), wa.weight.reshape(wa.out_channels, -1), wa.bias)
-    h = _cbam_fast(F.leaky_relu(h, slope), model.cbam1)
-    h = _cbam_fast(F.leaky_relu(_pairs(h, model.conv2Db, h2), slope), model.cbam2)
-    h = _cbam_fast(F.leaky_relu(_pairs(h, model.conv2Dc, 1), slope), model.cbam3)
-    wd = model.conv2Dd
-    out = F.linear(h[:, 0], wd.weight.reshape(wd.out_channels, -1), wd.bias)
-    if c.output_activation:
-        out = F.leaky_relu(out, slope)
-    return out.reshape(n, c.t_out, 2)
-
-
-def fast_forward(model: Pishgu, positions, frame_index=None, n_frames=None):
-    """Pishgu.forward with :func:`fast_steps` (same parameters, buffers and result)."""
-    x, undo = model.to_frame(positions)
-    disp = step_displacements(x)
-    extra = model.interaction_term(positions, frame_index, n_frames)
-    steps = fast_steps(model, x, disp, frame_index, n_frames, extra)
-    if model.config.cv_residual:
-        steps = steps + disp[:, -1:]
-    return model.from_frame(steps.cumsum(1), undo, positions)
-
-
-def check_fast_forward(model: Pishgu, batch, tol: float = 1e-4) -> float:
-    """Max relative difference of fast_forward vs the module (train mode, buffers restored)."""
-    state = copy.deepcopy(model.state_dict())
-    was = model.training
-    model.train()
-    with torch.no_grad():
-        a = model(batch.obs, batch.frame_index, batch.n_frames)
-        model.load_state_dict(state)
-        b = fast_forward(model, batch.obs, batch.frame_index, batch.n_frames)
-        model.load_state_dict(state)
-    model.train(was)
-    err = float((a - b).abs().max() / a.abs().max().clamp_min(1.0))
-    if err > tol:
-        raise AssertionError(f"fast training forward differs from Pishgu.forward by {err:.2e}")
-    return err
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,19 +235,6 @@ def predict_torch(model: Pishgu, w: Windows, chunk_scenes: int = 512) -> np.ndar
         out.append(model(b.obs, b.frame_index, b.n_frames).numpy())
     model.train(was)
     return np.concatenate(out).astype(np.float32)
-
-
-def scores(pred: np.ndarray, w: Windows, dom: Domain) -> Dict[str, Any]:
-    res: Dict[str, Any] = {"ade": ade(pred, w.fut), "fde": fde(pred, w.fut), "samples": w.n_samples,
-                           "scenes": w.n_scenes}
-    if dom.rmse_seconds:
-        res["rmse"] = rmse_at(pred, w.fut, dom.fps, list(dom.rmse_seconds))
-        res["rmse_seconds"] = list(dom.rmse_seconds)
-    return res
-
-
-def cv_scores(w: Windows, dom: Domain) -> Dict[str, Any]:
-    return scores(constant_velocity(w.obs, w.t_out).astype(np.float32), w, dom)
 
 
 def _scheduler(opt, o: TrainOptions, steps_per_epoch: int):
@@ -314,7 +281,6 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
     ``stop_after`` ends this call after that many epochs in total (the schedule still spans
     ``o.epochs``), as an interruption would; ``resume=True`` continues from ``last.pt``.
     """
-    o.check()
     torch.set_num_threads(max(1, int(o.threads)))
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -337,7 +303,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
     if not (resume and last.exists()):
         (run_dir / "history.jsonl").unlink(missing_ok=True)
     if resume and last.exists():
-        ck = torch.load(last, map_location="cpu", weights_only=False)
+        ck = torch.load(last, map_location="cpu", weights_only=True)
         if ck["options"] != asdict(o):
             diff = {k: (ck["options"].get(k), v) for k, v in asdict(o).items() if ck["options"].get(k) != v}
             log(f"warning: resuming with changed options (checkpoint, now): {diff}")
@@ -356,14 +322,13 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
         from tqdm import tqdm
         bar = tqdm(total=o.epochs, initial=start_epoch, desc=f"train {dom.name}", unit="ep",
                    dynamic_ncols=True, file=sys.stderr)
-    check_fast_forward(model, batcher.batch_of(torch.arange(min(8, batcher.n_scenes))))
     model.train()
     for epoch in range(start_epoch, o.epochs if stop_after is None else min(o.epochs, stop_after)):
         t0 = time.perf_counter()
         total, count = 0.0, 0
         for b in batcher:
             b = aug(b, gen)
-            pred = fast_forward(model, b.obs, b.frame_index, b.n_frames)
+            pred = model(b.obs, b.frame_index, b.n_frames)
             loss = loss_fn(pred, b.fut, o.loss, o.huber_beta)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -381,7 +346,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
             total += loss.item() * len(b.obs)
             count += len(b.obs)
         judged = ema if ema is not None else model
-        val = scores(predict_torch(judged, val_w), val_w, dom)
+        val = score(predict_torch(judged, val_w), val_w, dom)
         elapsed += time.perf_counter() - t0
         row = {"epoch": epoch, "loss": total / max(1, count), "val_ade": val["ade"],
                "val_fde": val["fde"], "lr": opt.param_groups[0]["lr"], "seconds": elapsed}
@@ -404,7 +369,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
             bar.update(1)
     if bar is not None:
         bar.close()
-    ck = torch.load(run_dir / "best.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(run_dir / "best.pt", map_location="cpu", weights_only=True)
     best_model = Pishgu(PishguConfig(**ck["config"]))
     best_model.load_state_dict(ck["model"])
     return FitResult(best_model.eval(), ck["epoch"], ck["val"], history, elapsed, run_dir)
@@ -413,40 +378,23 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
 # --------------------------------------------------------------------------------------------
 # Export and scoring through onnxruntime
 # --------------------------------------------------------------------------------------------
-def onnx_predict_fn(path: Path, threads: int = 1):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = max(1, threads)
-    so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    return lambda obs: sess.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(obs, np.float32)})[0]
-
-
-def onnx_scores(path: Path, w: Windows, dom: Domain, threads: int = 1) -> Dict[str, Any]:
-    """Scores of the ONNX file at ``path`` on ``w``, one onnxruntime call per scene."""
-    from pishgu_edge.evaluate import evaluate
-
-    res = evaluate(onnx_predict_fn(path, threads), w, dom)
-    return {k: v for k, v in res.items()}
-
-
 def export_model(model: Pishgu, spec: ModelSpec, out: Path, sets: Dict[str, Windows], dom: Domain,
                  extra_metrics: Optional[Dict[str, Any]] = None, threads: int = 1) -> ModelSpec:
-    """Export ``model`` to ``out``, measure val and test through the file, rewrite its card."""
+    """Export ``model`` to ``out``, score val and test through the file with ``Predictor``, rewrite its card."""
     import onnx
 
-    from .onnx_export import attach_card, export
+    from .onnx_export import attach_card, export, graph_card
 
     out = Path(out)
     export(model, spec, out)
+    predictor = Predictor(out, threads=threads)
     metrics: Dict[str, Any] = dict(extra_metrics or {})
     for part in ("val", "test"):
         if part in sets and sets[part].n_samples:
-            metrics[part] = onnx_scores(out, sets[part], dom, threads)
-            metrics[f"cv_{part}"] = cv_scores(sets[part], dom)
-    metrics["measured_with"] = "the exported ONNX file in onnxruntime (CPU), one call per scene"
-    spec = ModelSpec(**{**asdict(spec), "metrics": metrics})
+            metrics[part] = evaluate(predictor.predict, sets[part], dom)
+            metrics[f"cv_{part}"] = evaluate(cv_predict_fn(dom.t_out), sets[part], dom)
+    metrics["measured_with"] = "the exported ONNX file through pishgu_edge.Predictor (CPU), one call per scene"
+    spec = replace(graph_card(model.config, spec), metrics=metrics)
     proto = onnx.load(str(out))
     onnx.save(attach_card(proto, spec), str(out))
     return spec
@@ -465,25 +413,28 @@ def make_spec(o: TrainOptions, model: Pishgu, dom: Domain, domain_arg: str, spli
               data_desc: str, command: str, name: str, variant: str) -> ModelSpec:
     if domain_arg == "eth_ucy":
         dataset, src = "ETH/UCY world frame, metres", f"ETH/UCY (Social-GAN release), leave-one-out split {split}"
+    elif domain_arg in ("pedestrian", "vehicle"):
+        dataset = "bird's-eye ground plane, metres"
+        src = ("ETH/UCY training files and the extra pedestrian sets" if domain_arg == "pedestrian" else
+               "NGSIM US-101 train scenarios (CommonRoad) and the NGSIM Lankershim and Peachtree arterials")
+        src += f" except {split} (held out)" if split not in (None, "all") else ""
     else:
         dataset = "CommonRoad US-101 local frame, metres"
         src = "NGSIM US-101 (CommonRoad conversion), train scenarios"
     return ModelSpec(
         name=name, domain=dom.name, t_in=dom.t_in, t_out=dom.t_out, fps=dom.fps, units=dom.units,
-        coordinates=coordinates_text(o.frame, dataset),
+        coordinates=coordinates_text(o.model.frame, dataset),
         source=f"trained by pishgu-edge on {src}; architecture after Pishgu (Noghre, Katariya et al., "
                "ICCPS 2023)",
         licence="Apache-2.0", parameters=count_parameters(model), variant=variant, data=data_desc,
-        split=split or "us101 scenario split (train/val/test)", train_command=command,
+        split=split or ("all" if domain_arg in ("pedestrian", "vehicle") else "us101 scenario split (train/val/test)"),
+        train_command=command,
         notes=("options: " + json.dumps(asdict(o), sort_keys=True)))
 
 
 # --------------------------------------------------------------------------------------------
-# CLI
+# CLI: one flag per field of TrainOptions and of its PishguConfig
 # --------------------------------------------------------------------------------------------
-_D = TrainOptions()
-
-
 def _bool(s: str) -> bool:
     v = str(s).strip().lower()
     if v in ("1", "true", "yes", "on"):
@@ -493,40 +444,35 @@ def _bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
 
 
+def _option_fields() -> List[Tuple[type, Any]]:
+    """(owner class, field) for every option with a flag: the training fields, then the model's."""
+    out = [(TrainOptions, f) for f in fields(TrainOptions) if f.name != "model"]
+    return out + [(PishguConfig, f) for f in fields(PishguConfig) if f.metadata.get("cli", True)]
+
+
+def _flag(f) -> str:
+    return "--" + f.name.replace("_", "-")
+
+
 def add_cli(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a Pishgu model and export it to ONNX",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--domain", required=True, choices=["eth_ucy", "us101"])
-    p.add_argument("--split", choices=list(ETH_UCY_SPLITS), help="ETH/UCY leave-one-out split")
+    p.add_argument("--domain", required=True, choices=["eth_ucy", "us101", "pedestrian", "vehicle"])
+    p.add_argument("--split", choices=[*ETH_UCY_SPLITS, "all", *EXTRA_PEDESTRIAN_SETS, *VEHICLE_ROADS],
+                   help="eth_ucy: the leave-one-out split; pedestrian / vehicle: the data set held out (or all)")
     p.add_argument("--data-root", default=str(DEFAULT_DATA), help="folder holding eth_ucy/ and "
-                   "ngsim_us101_commonroad/ (default ../shared/data)")
-    p.add_argument("--epochs", type=int, help="default 60 (eth_ucy) / 100 (us101)")
-    p.add_argument("--lr", type=float, default=_D.lr)
-    p.add_argument("--batch-scenes", type=int, help="scenes per step, default 64 (eth_ucy) / 8 (us101)")
-    p.add_argument("--seed", type=int, default=_D.seed)
-    p.add_argument("--frame", choices=list(FRAMES), default=_D.frame)
-    p.add_argument("--cv-residual", type=_bool, default=_D.cv_residual, metavar="BOOL")
-    p.add_argument("--output-activation", type=_bool, default=_D.output_activation, metavar="BOOL")
-    p.add_argument("--augment", default=_D.augment,
-                   help="scene-level augmentation: comma list of rotate, reflect, or none")
-    p.add_argument("--aug-scale", type=float, default=_D.aug_scale, help="random scale 1 +- S")
-    p.add_argument("--aug-translate", type=float, default=_D.aug_translate, help="random shift sigma")
-    p.add_argument("--aug-noise", type=float, default=_D.aug_noise, help="input noise sigma")
-    p.add_argument("--loss", choices=list(LOSSES), default=_D.loss,
-                   help="l2: mean L2 displacement (ADE); l2sum: summed over steps; mse; smoothl1")
-    p.add_argument("--huber-beta", type=float, default=_D.huber_beta)
-    p.add_argument("--weight-decay", type=float, default=_D.weight_decay, help="AdamW decoupled decay")
-    p.add_argument("--schedule", choices=list(SCHEDULES), default=_D.schedule)
-    p.add_argument("--warmup-epochs", type=int, default=_D.warmup_epochs)
-    p.add_argument("--clip", type=float, default=_D.clip, help="gradient norm clip (0 = off)")
-    p.add_argument("--ema", type=float, default=_D.ema, help="weight EMA decay per step (0 = off)")
-    p.add_argument("--threads", type=int, default=_D.threads)
-    p.add_argument("--interaction", type=int, default=_D.interaction, metavar="H",
-                   help="neighbour-interaction term of hidden width H (0 = off, the paper's network)")
-    p.add_argument("--interaction-range", type=float, default=_D.interaction_range, metavar="R",
-                   help="interaction distance scale in metres (weights exp(-d / R))")
-    p.add_argument("--interaction-step-scale", type=float, default=_D.interaction_step_scale, metavar="S",
-                   help="factor on the relative last step fed to the interaction term (default 1)")
+                   "ngsim_us101_commonroad/ (default ../shared/data, relative to the working directory)")
+    defaults = TrainOptions()
+    for owner, f in _option_fields():
+        kind = typing.get_type_hints(owner)[f.name]
+        default = getattr(defaults.model if owner is PishguConfig else defaults, f.name)
+        per_domain = f.metadata.get("per_domain")
+        shown = ", ".join(f"{d[f.name]} ({k})" for k, d in DOMAIN_DEFAULTS.items()) if per_domain else default
+        p.add_argument(_flag(f), type=_bool if kind is bool else kind, default=None, choices=f.metadata.get("choices"),
+                       metavar="BOOL" if kind is bool else None, help=f"{f.metadata.get('help', '')} (default {shown})")
+    p.add_argument("--shrink", type=float, metavar="ALPHA",
+                   help="export with the learned residual over constant velocity scaled by ALPHA in [0, 1] (chosen "
+                        "on held-out data sets by experiments/shrink.py; folded into the last layer)")
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
@@ -540,11 +486,13 @@ def add_cli(sub) -> argparse.ArgumentParser:
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
-    values = {f.name: getattr(args, f.name) for f in fields(TrainOptions)}
+    """Flags given win, then the domain's defaults, then the dataclasses' own."""
+    given = {f.name: getattr(args, f.name) for _, f in _option_fields() if getattr(args, f.name, None) is not None}
     for k, v in DOMAIN_DEFAULTS.get(args.domain, {}).items():
-        if values.get(k) is None:
-            values[k] = v
-    return TrainOptions(**values)
+        given.setdefault(k, v)
+    model_names = {f.name for f in fields(PishguConfig)}
+    model = replace(TrainOptions().model, **{k: v for k, v in given.items() if k in model_names})
+    return TrainOptions(model=model, **{k: v for k, v in given.items() if k not in model_names})
 
 
 def command_of(args: argparse.Namespace) -> str:
@@ -553,10 +501,11 @@ def command_of(args: argparse.Namespace) -> str:
     if args.split:
         parts += ["--split", args.split]
     o = options_from_args(args)
-    for f in fields(TrainOptions):
-        if f.name == "threads":
-            continue
-        parts += ["--" + f.name.replace("_", "-"), str(getattr(o, f.name))]
+    for owner, f in _option_fields():
+        if f.metadata.get("reproduce", True):
+            parts += [_flag(f), str(getattr(o.model if owner is PishguConfig else o, f.name))]
+    if args.shrink is not None:
+        parts += ["--shrink", str(args.shrink)]
     if args.max_scenes:
         parts += ["--max-scenes", str(args.max_scenes)]
     return " ".join(shlex.quote(p) for p in parts)
@@ -566,14 +515,16 @@ def run(args: argparse.Namespace) -> int:
     if args.domain == "eth_ucy" and not args.split:
         print("python -m export train: error: --domain eth_ucy needs --split", file=sys.stderr)
         return 2
-    o = options_from_args(args)
     try:
-        o.check()
+        o = options_from_args(args)
+        if args.shrink is not None:
+            replace(o.model, residual_scale=args.shrink)  # checked before training, not after
     except ValueError as e:
         print(f"python -m export train: error: {e}", file=sys.stderr)
         return 2
-    name = args.name or (args.split if args.domain == "eth_ucy" else "us101")
-    run_dir = Path(args.run_dir) if args.run_dir else ROOT / "runs" / f"{name}_s{o.seed}"
+    name = args.name or {"eth_ucy": args.split, "us101": "us101", "pedestrian": f"pedestrian-{args.split or 'all'}",
+                         "vehicle": f"vehicle-{args.split or 'all'}"}[args.domain]
+    run_dir = Path(args.run_dir) if args.run_dir else DEFAULT_RUNS / f"{name}_s{o.seed}"
     out = Path(args.out) if args.out else run_dir / f"{name}.onnx"
     dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes)
     print(f"{name}: train {sets['train'].n_samples} samples / {sets['train'].n_scenes} scenes, "
@@ -582,19 +533,25 @@ def run(args: argparse.Namespace) -> int:
     res = fit(o, sets["train"], sets["val"], dom, run_dir, resume=args.resume,
               progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))
     command = command_of(args)
-    spec = make_spec(o, res.model, dom, args.domain, args.split, desc, command, name, args.variant)
+    model = res.model
+    if args.shrink is not None:  # the same weights, the residual scaled at export
+        model = Pishgu(replace(model.config, residual_scale=args.shrink))
+        model.load_state_dict(res.model.state_dict())
+        model.eval()
+    spec = make_spec(o, model, dom, args.domain, args.split, desc, command, name, args.variant)
     extra = {"best_epoch": res.best_epoch, "epochs": o.epochs, "train_seconds": round(res.seconds, 1),
              "threads": o.threads, "seed": o.seed}
-    spec = export_model(res.model, spec, out, sets, dom, extra, threads=1)
+    spec = export_model(model, spec, out, sets, dom, extra, threads=1)
     m = spec.metrics
     summary = {"name": name, "out": str(out), "best_epoch": res.best_epoch,
-               "train_seconds": round(res.seconds, 1), "parameters": spec.parameters,
-               "val": m["val"], "test": m["test"], "cv_val": m["cv_val"], "cv_test": m["cv_test"],
-               "command": command}
-    line = (f"{name}: best epoch {res.best_epoch}, val ADE/FDE {m['val']['ade']:.4f}/{m['val']['fde']:.4f} "
-            f"(CV {m['cv_val']['ade']:.4f}/{m['cv_val']['fde']:.4f}), test {m['test']['ade']:.4f}/"
-            f"{m['test']['fde']:.4f} (CV {m['cv_test']['ade']:.4f}/{m['cv_test']['fde']:.4f}), "
-            f"{res.seconds:.0f} s -> {out}")
+               "train_seconds": round(res.seconds, 1), "parameters": spec.parameters, "command": command,
+               **{k: m[k] for k in ("val", "test", "cv_val", "cv_test") if k in m}}
+    line = f"{name}: best epoch {res.best_epoch}"
+    for part in ("val", "test"):
+        if part in m:
+            line += (f", {part} ADE/FDE {m[part]['ade']:.4f}/{m[part]['fde']:.4f} "
+                     f"(CV {m['cv_' + part]['ade']:.4f}/{m['cv_' + part]['fde']:.4f})")
+    line += f", {res.seconds:.0f} s -> {out}"
     print(line)
     with open(run_dir / "result.json", "w", encoding="utf-8") as fh:
         json.dump(summary, fh, indent=2)

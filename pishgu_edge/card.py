@@ -12,6 +12,10 @@ from .errors import ModelError
 
 INPUT_NAME = "positions"
 OUTPUT_NAME = "future"
+# Further inputs of models with bounded neighbourhoods (pishgu_edge.neighbours): int64 (n, K) lists,
+# -1 padded, and float32 (n, K, 2) offsets of each listed neighbour's last position from the subject's.
+NEIGHBOURS_NAME = "neighbours"
+OFFSETS_NAME = "neighbour_offsets"
 PREFIX = "pishgu."
 
 
@@ -34,6 +38,15 @@ class ModelSpec:
     # Measured metrics, e.g. {"test": {"ade": .., "fde": .., "samples": ..}}; free-form JSON.
     metrics: Dict[str, Any] = field(default_factory=dict)
     notes: str = ""
+    # Locality: each subject sees at most `max_neighbours` others closer than this (model units), fed as
+    # the `neighbours` and `neighbour_offsets` inputs; 0 = the whole frame is one fully connected graph
+    # (the paper's). Such a model sees only relative coordinates: each track may be shifted by its own
+    # last position (the runtime does, in float64), so precision never depends on where the frame is.
+    neighbour_radius: float = 0.0
+    max_neighbours: int = 0
+    # The model's output moves with its input (it sees only relative coordinates), so the runtime may
+    # subtract a per-frame origin in float64 before the float32 cast and add it back after.
+    translation_invariant: bool = False
 
     @property
     def horizon_s(self) -> float:
@@ -62,6 +75,10 @@ class ModelSpec:
                     values[f.name] = int(raw)
                 elif f.type in ("float", float):
                     values[f.name] = float(raw)
+                elif f.type in ("bool", bool):
+                    if raw not in ("True", "False"):
+                        raise ValueError("expected True or False")
+                    values[f.name] = raw == "True"
                 else:
                     values[f.name] = raw
             except ValueError as e:

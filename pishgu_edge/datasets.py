@@ -9,32 +9,47 @@ Formats
   windows by :func:`sgan_windows` (the Social-GAN loader's construction, see there).
 * MOTChallenge tracker output: ``frame, id, left, top, width, height, conf, ...`` -> :func:`read_mot`.
 * NGSIM US-101 as converted by CommonRoad (one CSV, 27 scenarios) -> :func:`us101_windows`.
+* NGSIM urban-arterial vehicle CSVs (``scenario,frame,id,x,y``, one file per scene) ->
+  :func:`read_vehicle_csv`, :func:`vehicle_windows` (the US-101 window rule).
 
-:func:`load_windows` picks the reader from a path's content.
+Every reader takes UTF-8 text (a byte order mark is skipped) and raises :class:`DataError` with
+``file:line`` for anything it cannot use: bytes that are not UTF-8, missing or malformed fields,
+non-integer ids, NaN/inf or coordinates beyond +-:data:`~pishgu_edge.tracks.COORD_LIMIT`, a track
+twice at one instant.
+
+:func:`detect_kind` tells the formats apart from a path's content; :func:`load_windows` picks the
+reader with it.
 
 A *scene* is one graph: every subject kept in one window of one file (or scenario). The samples of
 one scene are contiguous in a :class:`Windows`, scenes in reading order.
 """
 from __future__ import annotations
 
+import codecs
 import csv
+import functools
 import math
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from .domains import ETH_UCY_SPLITS, Domain, get_domain
 from .errors import DataError
+from .tracks import COORD_LIMIT
 
 PathLike = Union[str, "os.PathLike[str]"]
 
 __all__ = [
     "TrackRows", "Windows", "Scene", "read_sgan", "read_mot", "windows_from_rows", "sgan_windows",
     "read_us101", "us101_windows", "US101_SPLITS", "US101_VAL", "US101_TEST", "us101_split_of",
-    "detect_kind", "default_domain", "load_windows", "concat_windows",
+    "ScenarioRows", "read_vehicle_csv", "vehicle_windows", "VEHICLE_COLUMNS",
+    "KINDS", "KIND_NAMES", "KIND_LAYOUTS", "KIND_RATES", "LABELLED_KINDS", "TRACK_KINDS", "detect_kind",
+    "default_domain", "check_rate_units", "load_windows", "concat_windows", "read_text_lines", "MAX_INTEGER",
+    "data_files", "FOLDER_SUFFIX",
 ]
 
 
@@ -216,20 +231,77 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Readers
 # --------------------------------------------------------------------------------------------
+#: Largest accepted ``|frame|`` or ``|id|``: every integer up to it is exact in a float64.
+MAX_INTEGER = 2 ** 53
+
+
 def _integral(value: float, what: str, path: str, lineno: int) -> int:
     if not value.is_integer():
         raise DataError(f"{path}:{lineno}: {what} {value!r} is not an integer")
+    if abs(value) > MAX_INTEGER:
+        raise DataError(f"{path}:{lineno}: {what} {value:g} is beyond +-2**53; expected an integer id")
     return int(value)
 
 
-def _finish_rows(frames: List[int], tracks: List[int], xy: List[Tuple[float, float]],
-                 lines: List[int], path: str) -> TrackRows:
-    rows = TrackRows(frame=np.asarray(frames, dtype=np.int64).reshape(-1),
-                     track=np.asarray(tracks, dtype=np.int64).reshape(-1),
-                     xy=np.asarray(xy, dtype=np.float64).reshape(-1, 2),
-                     line=np.asarray(lines, dtype=np.int64).reshape(-1), source=path)
-    _check_duplicates(rows)
-    return rows
+def _check_coordinates(values: Sequence[float], text: str, path: str, lineno: int) -> None:
+    """Finite coordinates within +-COORD_LIMIT (the stream's bound), else DataError at path:line."""
+    for v in values:
+        if not math.isfinite(v):
+            raise DataError(f"{path}:{lineno}: non-finite value in {text.strip()[:80]!r}")
+        if abs(v) > COORD_LIMIT:
+            raise DataError(f"{path}:{lineno}: coordinate {v:g} is beyond +-{COORD_LIMIT:g}; expected "
+                            f"positions in metres or pixels, got {text.strip()[:80]!r}")
+
+
+def read_text_lines(path: str, what: str) -> Iterator[Tuple[int, str]]:
+    """(1-based line number, text) of every line of a UTF-8 text file; a UTF-8 byte order mark at its
+    start is skipped. DataError naming the file when it cannot be read, and file:line at the first
+    byte that is not UTF-8."""
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a folder, device or pipe (which could block open)
+            raise DataError(f"{path}: cannot open {what} file: not a regular file")
+        fh = open(path, "rb")
+    except OSError as e:
+        raise DataError(f"{path}: cannot open {what} file: {e.strerror or e}") from None
+    with fh:
+        lineno = 0
+        try:
+            for lineno, raw in enumerate(fh, 1):
+                if lineno == 1 and raw.startswith(codecs.BOM_UTF8):
+                    raw = raw[len(codecs.BOM_UTF8):]
+                try:
+                    text = raw.decode("utf-8")
+                except UnicodeDecodeError as e:
+                    raise DataError(f"{path}:{lineno}: byte 0x{raw[e.start]:02x} at column {e.start + 1} is not "
+                                    f"UTF-8; expected a UTF-8 (or ASCII) text {what} file") from None
+                yield lineno, text
+        except OSError as e:
+            raise DataError(f"{path}:{lineno + 1}: cannot read {what} file: {e.strerror or e}") from None
+
+
+Row = Tuple[int, int, float, float]  # frame, track, x, y
+
+
+def _read_rows(path: PathLike, what: str, parse: Callable[[str, str, int], Row]) -> TrackRows:
+    """One row per non-blank line of the text file ``path``, by ``parse(text, path, lineno)``;
+    DataError naming the file as ``what`` when it cannot be read, for a track twice in a frame,
+    and file:line for text that is not UTF-8 or coordinates that are not finite or beyond
+    +-COORD_LIMIT."""
+    path = str(path)
+    rows: List[Row] = []
+    lines: List[int] = []
+    for lineno, text in read_text_lines(path, what):
+        if text.strip():
+            row = parse(text, path, lineno)
+            _check_coordinates(row[2:], text, path, lineno)
+            rows.append(row)
+            lines.append(lineno)
+    out = TrackRows(frame=np.asarray([r[0] for r in rows], dtype=np.int64).reshape(-1),
+                    track=np.asarray([r[1] for r in rows], dtype=np.int64).reshape(-1),
+                    xy=np.asarray([r[2:] for r in rows], dtype=np.float64).reshape(-1, 2),
+                    line=np.asarray(lines, dtype=np.int64).reshape(-1), source=path)
+    _check_duplicates(out)
+    return out
 
 
 def _check_duplicates(rows: TrackRows) -> None:
@@ -253,35 +325,23 @@ def read_sgan(path: PathLike) -> TrackRows:
     are skipped. A track appearing twice in one frame is a :class:`DataError` (Social-GAN's own
     loader crashes or mixes the rows up there).
     """
-    path = str(path)
-    frames: List[int] = []
-    tracks: List[int] = []
-    xy: List[Tuple[float, float]] = []
-    lines: List[int] = []
+    return _read_rows(path, "Social-GAN", _sgan_row)
+
+
+def _sgan_row(text: str, path: str, lineno: int) -> Row:
+    parts = text.split()
+    if len(parts) != 4:
+        raise DataError(f"{path}:{lineno}: expected 4 fields 'frame id x y', "
+                        f"got {len(parts)}: {text.strip()[:80]!r}")
     try:
-        fh = open(path, "r", encoding="utf-8")
-    except OSError as e:
-        raise DataError(f"{path}: cannot open Social-GAN file: {e.strerror or e}") from None
-    with fh:
-        for lineno, text in enumerate(fh, 1):
-            parts = text.split()
-            if not parts:
-                continue
-            if len(parts) != 4:
-                raise DataError(f"{path}:{lineno}: expected 4 fields 'frame id x y', "
-                                f"got {len(parts)}: {text.strip()[:80]!r}")
-            try:
-                vals = [float(p) for p in parts]
-            except ValueError:
-                raise DataError(f"{path}:{lineno}: expected numbers 'frame id x y', "
-                                f"got {text.strip()[:80]!r}") from None
-            if not all(math.isfinite(v) for v in vals):
-                raise DataError(f"{path}:{lineno}: non-finite value in {text.strip()[:80]!r}")
-            frames.append(_integral(vals[0], "frame id", path, lineno))
-            tracks.append(_integral(vals[1], "pedestrian id", path, lineno))
-            xy.append((vals[2], vals[3]))
-            lines.append(lineno)
-    return _finish_rows(frames, tracks, xy, lines, path)
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise DataError(f"{path}:{lineno}: expected numbers 'frame id x y', "
+                        f"got {text.strip()[:80]!r}") from None
+    if not all(math.isfinite(v) for v in vals[:2]):
+        raise DataError(f"{path}:{lineno}: non-finite value in {text.strip()[:80]!r}")
+    return (_integral(vals[0], "frame id", path, lineno), _integral(vals[1], "pedestrian id", path, lineno),
+            vals[2], vals[3])
 
 
 def read_mot(path: PathLike, anchor: str = "bottom") -> TrackRows:
@@ -296,43 +356,30 @@ def read_mot(path: PathLike, anchor: str = "bottom") -> TrackRows:
     """
     if anchor not in ("bottom", "center"):
         raise DataError(f"read_mot: anchor must be 'bottom' or 'center', got {anchor!r}")
-    path = str(path)
-    frames: List[int] = []
-    tracks: List[int] = []
-    xy: List[Tuple[float, float]] = []
-    lines: List[int] = []
+    return _read_rows(path, "MOT", functools.partial(_mot_row, anchor=anchor))
+
+
+def _mot_row(text: str, path: str, lineno: int, anchor: str) -> Row:
+    parts = text.split(",")
+    if len(parts) < 6:
+        raise DataError(f"{path}:{lineno}: expected at least 6 comma-separated fields "
+                        f"'frame, id, left, top, width, height, ...', got {len(parts)}: "
+                        f"{text.strip()[:80]!r}")
     try:
-        fh = open(path, "r", encoding="utf-8")
-    except OSError as e:
-        raise DataError(f"{path}: cannot open MOT file: {e.strerror or e}") from None
-    with fh:
-        for lineno, text in enumerate(fh, 1):
-            if not text.strip():
-                continue
-            parts = text.split(",")
-            if len(parts) < 6:
-                raise DataError(f"{path}:{lineno}: expected at least 6 comma-separated fields "
-                                f"'frame, id, left, top, width, height, ...', got {len(parts)}: "
-                                f"{text.strip()[:80]!r}")
-            try:
-                f, i, left, top, w, h = (float(p) for p in parts[:6])
-            except ValueError:
-                raise DataError(f"{path}:{lineno}: expected numbers in the first 6 fields "
-                                f"'frame, id, left, top, width, height', got {text.strip()[:80]!r}") from None
-            if not all(math.isfinite(v) for v in (f, i, left, top, w, h)):
-                raise DataError(f"{path}:{lineno}: non-finite value in {text.strip()[:80]!r}")
-            frame = _integral(f, "frame", path, lineno)
-            track = _integral(i, "track id", path, lineno)
-            if track < 0:
-                raise DataError(f"{path}:{lineno}: track id {track}: expected tracker output with "
-                                "ids >= 0 (id -1 marks untracked detections)")
-            if w < 0 or h < 0:
-                raise DataError(f"{path}:{lineno}: negative box size {w} x {h}")
-            frames.append(frame)
-            tracks.append(track)
-            xy.append((left + w / 2.0, top + (h if anchor == "bottom" else h / 2.0)))
-            lines.append(lineno)
-    return _finish_rows(frames, tracks, xy, lines, path)
+        f, i, left, top, w, h = (float(p) for p in parts[:6])
+    except ValueError:
+        raise DataError(f"{path}:{lineno}: expected numbers in the first 6 fields "
+                        f"'frame, id, left, top, width, height', got {text.strip()[:80]!r}") from None
+    if not all(math.isfinite(v) for v in (f, i, left, top, w, h)):
+        raise DataError(f"{path}:{lineno}: non-finite value in {text.strip()[:80]!r}")
+    frame = _integral(f, "frame", path, lineno)
+    track = _integral(i, "track id", path, lineno)
+    if track < 0:
+        raise DataError(f"{path}:{lineno}: track id {track}: expected tracker output with "
+                        "ids >= 0 (id -1 marks untracked detections)")
+    if w < 0 or h < 0:
+        raise DataError(f"{path}:{lineno}: negative box size {w} x {h}")
+    return frame, track, left + w / 2.0, top + (h if anchor == "bottom" else h / 2.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,15 +477,28 @@ def windows_from_rows(rows: TrackRows, t_in: int = 8, t_out: int = 12, stride: i
     return _make_windows([(rows.source, uniq_frames[starts], counts, tid, wxy)], t_in, t_out)
 
 
-def _sgan_files(path: PathLike) -> List[Path]:
+#: The file suffix of each kind that comes as a folder of files.
+FOLDER_SUFFIX = {"sgan": ".txt", "vehicle": ".csv"}
+
+
+def data_files(path: PathLike, kind: str) -> List[Path]:
+    """The files a reader of ``kind`` ('sgan' or 'vehicle') takes from ``path``: ``[path]`` for a file,
+    the folder's ``*.txt`` / ``*.csv`` files in sorted name order for a folder (DataError for none)."""
+    return _data_files(path, FOLDER_SUFFIX[kind], KIND_NAMES[kind])
+
+
+def _data_files(path: PathLike, suffix: str, what: str) -> List[Path]:
+    """``[path]`` for a file, the regular ``*<suffix>`` files of a folder in sorted name order."""
     p = Path(path)
     if p.is_dir():
-        files = sorted(q for q in p.iterdir() if q.suffix == ".txt" and q.is_file())
+        files = sorted(q for q in p.iterdir() if q.suffix == suffix and q.is_file())
         if not files:
-            raise DataError(f"{p}: folder holds no *.txt Social-GAN files")
+            raise DataError(f"{p}: folder holds no *{suffix} {what} files")
         return files
     if p.is_file():
         return [p]
+    if p.exists():
+        raise DataError(f"{p}: not a regular file or folder")
     raise DataError(f"{p}: no such file or folder")
 
 
@@ -456,7 +516,7 @@ def sgan_windows(path: PathLike, t_in: int = 8, t_out: int = 12) -> Windows:
     pedestrian twice in one frame is a DataError. The standard ETH/UCY files have neither.
     """
     parts = []
-    for f in _sgan_files(path):
+    for f in _data_files(path, ".txt", "Social-GAN"):
         rows = read_sgan(f)
         w = windows_from_rows(rows, t_in, t_out, stride=1, min_subjects=2, decimals=4)
         parts.append(w)
@@ -464,9 +524,11 @@ def sgan_windows(path: PathLike, t_in: int = 8, t_out: int = 12) -> Windows:
 
 
 # --------------------------------------------------------------------------------------------
-# NGSIM US-101 (CommonRoad) CSV
+# Vehicle CSVs: NGSIM US-101 (CommonRoad, one file) and the NGSIM urban-arterial scenes
 # --------------------------------------------------------------------------------------------
 US101_COLUMNS = ("scenario", "obstacle_id", "time_step", "x_m", "y_m")
+#: ``../shared/data/extra/vehicle/<set>/<scene>.csv``: one row per vehicle and 0.1 s frame, metres.
+VEHICLE_COLUMNS = ("scenario", "frame", "id", "x", "y")
 
 # Split by scenario (never by window). Fixed lists, spread over the recording; every other
 # scenario is train. With the default windows (15 -> 25 steps, stride 5) they hold 1208 test
@@ -480,6 +542,7 @@ US101_VAL: Tuple[str, ...] = (
 )
 US101_SPLITS = ("train", "val", "test", "all")
 US101_FPS = 10.0  # time_step is 0.1 s
+VEHICLE_FPS = 10.0  # frame is 0.1 s
 
 
 def us101_split_of(scenario: str) -> str:
@@ -492,9 +555,10 @@ def us101_split_of(scenario: str) -> str:
 
 
 @dataclass(frozen=True, eq=False)
-class US101Rows:
-    """The CSV's rows sorted by (scenario, obstacle_id, time_step); ``scenarios`` the sorted names,
-    ``scenario`` int64 index into them."""
+class ScenarioRows:
+    """A vehicle CSV's rows sorted by (scenario, vehicle id, time step); ``scenarios`` the sorted
+    names, ``scenario`` int64 index into them; ``obstacle`` the vehicle ids, ``time_step`` the
+    frames (0.1 s each), ``line`` each row's line in ``source``."""
 
     scenarios: Tuple[str, ...]
     scenario: np.ndarray
@@ -505,36 +569,33 @@ class US101Rows:
     source: str
 
 
-def read_us101(csv_path: PathLike) -> US101Rows:
-    """Read the CommonRoad US-101 CSV (header with at least ``scenario, obstacle_id, time_step,
-    x_m, y_m``; other columns ignored).
+US101Rows = ScenarioRows  # the name of earlier releases
 
-    Rows may come in any order (they are sorted by scenario, obstacle, time step); a repeated
-    (scenario, obstacle_id, time_step) is a DataError, as are missing columns, non-integer ids or
-    time steps, and non-finite coordinates.
-    """
+
+def _read_scenario_csv(csv_path: PathLike, what: str, columns: Sequence[str]) -> ScenarioRows:
+    """Rows of a CSV with a header naming at least ``columns``, the names of (scenario, vehicle id,
+    time step, x, y) in this order (the header may order them otherwise; other columns are ignored;
+    rows may come in any order); DataError with file:line for everything wrong."""
     path = str(csv_path)
-    try:
-        fh = open(path, "r", encoding="utf-8", newline="")
-    except OSError as e:
-        raise DataError(f"{path}: cannot open US-101 CSV: {e.strerror or e}") from None
+    cols = ", ".join(columns)
+    sc_col, id_col, step_col = columns[:3]
     names: Dict[str, int] = {}
     sc_idx: List[int] = []
     obs_id: List[int] = []
     steps: List[int] = []
     xy: List[Tuple[float, float]] = []
     lines: List[int] = []
-    with fh:
-        reader = csv.reader(fh)
+    reader = csv.reader(text for _, text in read_text_lines(path, what))
+    try:
         header = next(reader, None)
         if header is None:
-            raise DataError(f"{path}: empty file, expected a CSV header with {', '.join(US101_COLUMNS)}")
+            raise DataError(f"{path}: empty file, expected a CSV header with {cols}")
         header = [h.strip() for h in header]
-        missing = [c for c in US101_COLUMNS if c not in header]
+        missing = [c for c in columns if c not in header]
         if missing:
-            raise DataError(f"{path}:1: missing column(s) {', '.join(missing)}; expected a header "
-                            f"with {', '.join(US101_COLUMNS)}")
-        ci = [header.index(c) for c in US101_COLUMNS]
+            raise DataError(f"{path}:{reader.line_num}: missing column(s) {', '.join(missing)}; expected a "
+                            f"header with {cols}")
+        ci = [header.index(c) for c in columns]
         need = max(ci) + 1
         for row in reader:
             lineno = reader.line_num
@@ -544,19 +605,23 @@ def read_us101(csv_path: PathLike) -> US101Rows:
                 raise DataError(f"{path}:{lineno}: expected {len(header)} fields, got {len(row)}")
             name = row[ci[0]].strip()
             if not name:
-                raise DataError(f"{path}:{lineno}: empty scenario name")
+                raise DataError(f"{path}:{lineno}: empty {sc_col} name")
+            fields = [row[i] for i in ci[1:]]
             try:
-                o, ts, x, y = (float(row[i]) for i in ci[1:])
+                o, ts, x, y = (float(v) for v in fields)
             except ValueError:
-                raise DataError(f"{path}:{lineno}: expected numbers in obstacle_id, time_step, x_m, "
-                                f"y_m, got {[row[i] for i in ci[1:]]}") from None
-            if not all(math.isfinite(v) for v in (o, ts, x, y)):
-                raise DataError(f"{path}:{lineno}: non-finite value in {[row[i] for i in ci[1:]]}")
+                raise DataError(f"{path}:{lineno}: expected numbers in {', '.join(columns[1:])}, "
+                                f"got {str(fields)[:120]}") from None
+            if not (math.isfinite(o) and math.isfinite(ts)):
+                raise DataError(f"{path}:{lineno}: non-finite value in {fields}")
+            _check_coordinates((x, y), str(fields), path, lineno)
             sc_idx.append(names.setdefault(name, len(names)))
-            obs_id.append(_integral(o, "obstacle_id", path, lineno))
-            steps.append(_integral(ts, "time_step", path, lineno))
+            obs_id.append(_integral(o, id_col, path, lineno))
+            steps.append(_integral(ts, step_col, path, lineno))
             xy.append((x, y))
             lines.append(lineno)
+    except csv.Error as e:
+        raise DataError(f"{path}:{reader.line_num}: not a readable CSV row ({e})") from None
     # re-index scenarios by sorted name
     order_names = sorted(names)
     remap = np.empty(len(names), np.int64)
@@ -564,18 +629,57 @@ def read_us101(csv_path: PathLike) -> US101Rows:
         remap[names[n]] = new
     sc = remap[np.asarray(sc_idx, np.int64)] if sc_idx else np.zeros(0, np.int64)
     ob = np.asarray(obs_id, np.int64)
-    ts = np.asarray(steps, np.int64)
+    ts_arr = np.asarray(steps, np.int64)
     ln = np.asarray(lines, np.int64)
-    order = np.lexsort((ts, ob, sc))
-    sc, ob, ts, ln = sc[order], ob[order], ts[order], ln[order]
+    order = np.lexsort((ts_arr, ob, sc))
+    sc, ob, ts_arr, ln = sc[order], ob[order], ts_arr[order], ln[order]
     xy_arr = np.asarray(xy, np.float64).reshape(-1, 2)[order]
-    dup = np.flatnonzero((sc[1:] == sc[:-1]) & (ob[1:] == ob[:-1]) & (ts[1:] == ts[:-1]))
+    dup = np.flatnonzero((sc[1:] == sc[:-1]) & (ob[1:] == ob[:-1]) & (ts_arr[1:] == ts_arr[:-1]))
     if dup.size:
         a, b = sorted((int(ln[dup[0]]), int(ln[dup[0] + 1])))
-        raise DataError(f"{path}:{b}: duplicate row for scenario {order_names[sc[dup[0]]]}, "
-                        f"obstacle {int(ob[dup[0]])}, time_step {int(ts[dup[0]])} (also line {a}); "
-                        "expected one row per (scenario, obstacle_id, time_step)")
-    return US101Rows(tuple(order_names), sc, ob, ts, xy_arr, ln, path)
+        raise DataError(f"{path}:{b}: duplicate row for {sc_col} {order_names[sc[dup[0]]]}, {id_col} "
+                        f"{int(ob[dup[0]])}, {step_col} {int(ts_arr[dup[0]])} (also line {a}); expected one row "
+                        f"per ({sc_col}, {id_col}, {step_col})")
+    return ScenarioRows(tuple(order_names), sc, ob, ts_arr, xy_arr, ln, path)
+
+
+def read_us101(csv_path: PathLike) -> ScenarioRows:
+    """Read the CommonRoad US-101 CSV (header with at least ``scenario, obstacle_id, time_step,
+    x_m, y_m``; other columns ignored).
+
+    Rows may come in any order (they are sorted by scenario, obstacle, time step); a repeated
+    (scenario, obstacle_id, time_step) is a DataError, as are missing columns, non-integer ids or
+    time steps, non-finite or absurd (beyond +-COORD_LIMIT) coordinates and bytes that are not
+    UTF-8 (a byte order mark is accepted), each with file:line.
+    """
+    return _read_scenario_csv(csv_path, "US-101 CSV", US101_COLUMNS)
+
+
+def read_vehicle_csv(csv_path: PathLike) -> ScenarioRows:
+    """Read one vehicle CSV of ``../shared/data/extra/vehicle/<set>/`` (NGSIM Lankershim and Peachtree
+    via CommonRoad): header with at least ``scenario, frame, id, x, y`` (frame = 0.1 s, x/y metres);
+    the same checks as :func:`read_us101` (here per (scenario, id, frame))."""
+    return _read_scenario_csv(csv_path, "vehicle CSV", ("scenario", "id", "frame", "x", "y"))
+
+
+def _scenario_parts(rows: ScenarioRows, length: int, stride: int, source: Optional[str] = None,
+                    keep: Callable[[str], bool] = lambda name: True) -> list:
+    """The vehicle window rule, per scenario (in sorted name order): windows of ``length``
+    consecutive time steps (consecutive = step + 1, a missing step is a gap) starting at the
+    scenario's first time step and every ``stride`` steps after; vehicles present at all steps of a
+    window are its subjects (ordered by id); windows with >= 2 vehicles are kept. Parts for
+    :func:`_make_windows`, named ``source`` (default: the scenario name)."""
+    parts = []
+    bounds = np.searchsorted(rows.scenario, np.arange(len(rows.scenarios) + 1))
+    for i, name in enumerate(rows.scenarios):
+        if not keep(name):
+            continue
+        sl = slice(int(bounds[i]), int(bounds[i + 1]))
+        ts = rows.time_step[sl]
+        t0 = int(ts.min())
+        starts, counts, tid, wxy = _window_core(ts - t0, rows.obstacle[sl], rows.xy[sl], length, stride, 2)
+        parts.append((name if source is None else source, starts + t0, counts, tid, wxy))
+    return parts
 
 
 def us101_windows(csv_path: PathLike, split: str = "all", t_in: int = 15, t_out: int = 25,
@@ -597,30 +701,54 @@ def us101_windows(csv_path: PathLike, split: str = "all", t_in: int = 15, t_out:
         raise DataError(f"us101_windows: split must be one of {', '.join(US101_SPLITS)}, got {split!r}")
     _check_horizons(t_in, t_out, stride, 1)
     rows = read_us101(csv_path)
-    length = t_in + t_out
+    parts = _scenario_parts(rows, t_in + t_out, stride,
+                            keep=lambda name: split == "all" or us101_split_of(name) == split)
+    return _make_windows(parts, t_in, t_out)
+
+
+def vehicle_windows(path: PathLike, t_in: int = 15, t_out: int = 25, stride: int = 5) -> Windows:
+    """Windows of a vehicle CSV (:func:`read_vehicle_csv`) or of every ``*.csv`` of a folder (sorted by
+    name), by the rule of :func:`us101_windows` (per scenario, stride 5 from its first frame, every
+    vehicle present in all ``t_in + t_out`` frames, >= 2 vehicles). ``scene_source`` is the file."""
+    _check_horizons(t_in, t_out, stride, 1)
     parts = []
-    bounds = np.searchsorted(rows.scenario, np.arange(len(rows.scenarios) + 1))
-    for i, name in enumerate(rows.scenarios):
-        if split != "all" and us101_split_of(name) != split:
-            continue
-        sl = slice(int(bounds[i]), int(bounds[i + 1]))
-        ts = rows.time_step[sl]
-        t0 = int(ts.min())
-        starts, counts, tid, wxy = _window_core(ts - t0, rows.obstacle[sl], rows.xy[sl], length,
-                                                stride, 2)
-        parts.append((name, starts + t0, counts, tid, wxy))
+    for f in _data_files(path, ".csv", "vehicle CSV"):
+        parts.extend(_scenario_parts(read_vehicle_csv(f), t_in + t_out, stride, source=str(f)))
     return _make_windows(parts, t_in, t_out)
 
 
 # --------------------------------------------------------------------------------------------
 # Dispatch
 # --------------------------------------------------------------------------------------------
+#: What :func:`detect_kind` tells apart, and each kind's name and layout for messages.
+KINDS = ("sgan", "mot", "us101", "vehicle")
+KIND_NAMES = {"sgan": "Social-GAN text", "mot": "MOTChallenge tracker output", "us101": "the US-101 CSV",
+              "vehicle": "a vehicle CSV"}
+KIND_LAYOUTS = {"sgan": "Social-GAN text 'frame id x y'",
+                "mot": "MOTChallenge 'frame, id, left, top, width, height, ...'",
+                "us101": "a US-101 CSV with header " + ", ".join(US101_COLUMNS),
+                "vehicle": "a vehicle CSV with header " + ", ".join(VEHICLE_COLUMNS)}
+#: Each kind's sampling rate (Hz; None: the tracker's camera rate) and units, for checking data
+#: against a model's card: the Social-GAN files of ../shared (ETH/UCY and the extra pedestrian sets)
+#: are 2.5 FPS metres, the vehicle CSVs 10 Hz metres, MOT tracker output pixels.
+KIND_RATES: Dict[str, Tuple[Optional[float], str]] = {"sgan": (2.5, "m"), "mot": (None, "px"),
+                                                     "us101": (US101_FPS, "m"), "vehicle": (VEHICLE_FPS, "m")}
+#: Data with ground truth at a model's rate (eval, training) and tracker output (predict).
+LABELLED_KINDS = ("sgan", "us101", "vehicle")
+TRACK_KINDS = ("mot", "sgan")
+_SNIFF_BYTES = 1 << 16  # the sniffer reads at most this much of a line
+
+
 def _first_line(path: Path) -> str:
     try:
-        with open(path, "r", encoding="utf-8", errors="replace") as fh:
-            for text in fh:
-                if text.strip():
-                    return text.strip()
+        with open(path, "rb") as fh:
+            for _ in range(1000):  # blank lines before the first row
+                raw = fh.readline(_SNIFF_BYTES)
+                if not raw:
+                    break
+                text = raw.decode("utf-8", errors="replace").lstrip("\ufeff").strip()
+                if text:
+                    return text
     except OSError as e:
         raise DataError(f"{path}: cannot open: {e.strerror or e}") from None
     return ""
@@ -635,59 +763,109 @@ def _numbers(fields: Sequence[str]) -> bool:
     return True
 
 
-def detect_kind(path: PathLike) -> str:
-    """'sgan' (Social-GAN text file or folder of them) or 'us101' (CommonRoad US-101 CSV), from
-    the path's content; DataError for anything else (MOT tracker output included: it has no
-    ground truth at a model's frame rate)."""
-    p = Path(path)
-    if p.is_dir():
+def _folder_kind(p: Path) -> str:
+    """'sgan' for a folder of *.txt files, 'vehicle' for one of vehicle *.csv files."""
+    txt = [q for q in sorted(p.iterdir()) if q.suffix == ".txt" and q.is_file()]
+    csvs = [q for q in sorted(p.iterdir()) if q.suffix == ".csv" and q.is_file()]
+    if txt and csvs:
+        raise DataError(f"{p}: folder holds both *.txt and *.csv files; expected one kind of data "
+                        "(Social-GAN *.txt or vehicle *.csv)")
+    if txt:
         return "sgan"
-    if not p.is_file():
-        raise DataError(f"{p}: no such file or folder")
+    if csvs:
+        kind = _file_kind(csvs[0], [])
+        if kind != "vehicle":
+            raise DataError(f"{csvs[0]}: looks like {KIND_NAMES[kind]}; a folder of CSV files must hold "
+                            f"{KIND_LAYOUTS['vehicle']}")
+        return kind
+    raise DataError(f"{p}: folder holds no *.txt Social-GAN files and no *.csv vehicle files")
+
+
+def _file_kind(p: Path, expect: Sequence[str]) -> str:
+    wanted = " or ".join(KIND_LAYOUTS[k] for k in expect or KINDS)
     first = _first_line(p)
+    if not first:
+        raise DataError(f"{p}: empty file; expected {wanted}")
     fields = [s.strip() for s in first.split(",")]
+    ws = first.split()
     if all(c in fields for c in ("scenario", "obstacle_id", "time_step")):
         return "us101"
-    ws = first.split()
+    if all(c in fields for c in VEHICLE_COLUMNS):
+        return "vehicle"
+    if len(fields) >= 6 and _numbers(fields[:6]):
+        return "mot"
     if len(ws) == 4 and "," not in first and _numbers(ws):
         return "sgan"
-    if len(fields) >= 6 and _numbers(fields[:6]):
-        raise DataError(f"{p}:1: looks like MOTChallenge tracker output; eval needs ground "
-                        "truth: a Social-GAN text file or folder, or the US-101 CSV")
-    raise DataError(f"{p}:1: unknown data format; expected Social-GAN text 'frame id x y' or a "
-                    f"US-101 CSV with header {', '.join(US101_COLUMNS)}, got {first[:80]!r}")
+    raise DataError(f"{p}:1: unknown format; expected {wanted}, got {first[:80]!r}")
+
+
+def detect_kind(path: PathLike, expect: Sequence[str] = KINDS) -> str:
+    """The kind of data at ``path``, from its content: 'sgan' (a Social-GAN text file, or a folder
+    of them), 'mot' (MOTChallenge tracker output: >= 6 comma-separated numbers), 'us101' (the
+    CommonRoad US-101 CSV, by its header) or 'vehicle' (a vehicle CSV, by its header, or a folder
+    of them). The one format sniffer of ``eval``, ``predict`` and :func:`load_windows`. A UTF-8
+    byte order mark is ignored. DataError for a missing or empty file, an unknown format, or a kind
+    not in ``expect`` (the kinds the caller can use, e.g. :data:`LABELLED_KINDS`)."""
+    p = Path(path)
+    wanted = " or ".join(KIND_LAYOUTS[k] for k in expect)
+    if p.is_dir():
+        kind, where = _folder_kind(p), f"{p}"
+    elif p.is_file():
+        kind, where = _file_kind(p, expect), f"{p}:1"
+    elif p.exists():
+        raise DataError(f"{p}: not a regular file or folder; expected {wanted}")
+    else:
+        raise DataError(f"{p}: no such file or folder")
+    if kind not in expect:
+        raise DataError(f"{where}: looks like {KIND_NAMES[kind]}; expected {wanted}")
+    return kind
 
 
 def default_domain(path: PathLike) -> Domain:
-    """The domain data at ``path`` belongs to when no model says otherwise: 'us101' for the CSV;
-    for Social-GAN text the ETH/UCY split named in the path (e.g. ``eth_ucy/zara1/test``), else
-    'eth' (all pedestrian domains share 8 -> 12 at 2.5 FPS)."""
-    if detect_kind(path) == "us101":
-        return get_domain("us101")
+    """The domain data at ``path`` belongs to when no model says otherwise: 'us101' for the US-101
+    CSV, 'vehicle' for vehicle CSVs; for Social-GAN text the ETH/UCY split named in the path (e.g.
+    ``eth_ucy/zara1/test``), else 'eth' (all pedestrian domains share 8 -> 12 at 2.5 FPS)."""
+    kind = detect_kind(path, LABELLED_KINDS)
+    if kind in ("us101", "vehicle"):
+        return get_domain(kind)
     for part in reversed(Path(path).resolve().parts):
         if part in ETH_UCY_SPLITS:
             return get_domain(part)
     return get_domain("eth")
 
 
+def check_rate_units(path: PathLike, kind: str, domain: Domain) -> None:
+    """DataError when data of ``kind`` (its :data:`KIND_RATES`) cannot match ``domain``'s rate and
+    units: windows of 2.5 FPS data scored by a 10 Hz model span four times the time it assumes,
+    metres scored in pixels mean nothing."""
+    fps, units = KIND_RATES[kind]
+    if (fps is not None and fps != domain.fps) or units != domain.units:
+        rate = "the camera's rate" if fps is None else f"{fps:g} Hz"
+        raise DataError(f"{path}: {KIND_NAMES[kind]} is sampled at {rate} in {units}; {domain.name!r} expects "
+                        f"{domain.fps:g} Hz in {domain.units}, so its windows would not match the model's card "
+                        "(eval --allow-mismatch, or load_windows(check=False), scores it anyway)")
+
+
 def load_windows(path: PathLike, domain: Optional[Union[Domain, str]] = None,
-                 split: str = "test") -> Windows:
+                 split: str = "test", check: bool = True) -> Windows:
     """Windows of ``path`` for ``domain`` (a Domain or its name; default :func:`default_domain`).
 
     Social-GAN text file or folder -> :func:`sgan_windows` with the domain's T_in / T_out;
-    US-101 CSV (10 Hz; DataError for a domain at another rate) -> :func:`us101_windows` with
-    the domain's T_in / T_out, stride 5 and ``split``
-    (default "test"; "all" for every scenario). ``split`` is ignored for Social-GAN data (the
-    folder is the split).
+    US-101 CSV -> :func:`us101_windows` with the domain's T_in / T_out, stride 5 and ``split``
+    (default "test"; "all" for every scenario); vehicle CSV or folder of them ->
+    :func:`vehicle_windows`. ``split`` is ignored for all but the US-101 CSV (the folder is the
+    split). ``check``: DataError when the data's rate or units (:data:`KIND_RATES`) differ from the
+    domain's (:func:`check_rate_units`); False builds the windows anyway.
     """
-    kind = detect_kind(path)
+    kind = detect_kind(path, LABELLED_KINDS)  # tracker output (MOT) has no ground truth at a model's rate
     if domain is None:
         domain = default_domain(path)
     elif isinstance(domain, str):
         domain = get_domain(domain)
+    if check:
+        check_rate_units(path, kind, domain)
     if kind == "us101":
-        if domain.fps != US101_FPS:
-            raise DataError(f"{path}: the US-101 CSV is sampled at {US101_FPS:g} Hz; domain "
-                            f"{domain.name!r} expects {domain.fps:g} FPS")
         return us101_windows(path, split=split, t_in=domain.t_in, t_out=domain.t_out)
+    if kind == "vehicle":
+        return vehicle_windows(path, t_in=domain.t_in, t_out=domain.t_out)
     return sgan_windows(path, t_in=domain.t_in, t_out=domain.t_out)

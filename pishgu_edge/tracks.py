@@ -42,6 +42,30 @@ New tracks
     at the mean velocity of the available samples (repeats the sample when ``m == 1``);
     ``pad="repeat"`` repeats the oldest sample (the subject "stood still" before).
     ``StreamResult.observed`` tells how many real samples each window holds.
+Implausible jumps
+    With ``max_speed`` (units per second; ``Predictor.stream`` passes the model's bound for its
+    kind of subject: 15 m/s pedestrians, 100 m/s vehicles), a detection whose next grid sample
+    would lie farther than ``max_speed / fps`` from the track's previous sample (or whose
+    segment from the previous detection implies more than ``max_speed``) *restarts* that track,
+    as a long gap does: a tracker's id switch or a 1 km glitch never enters a window, and the
+    other tracks are predicted as usual. ``StreamResult.restarted`` names the tracks restarted so
+    by that update, ``TrackStream.speed_restarts`` counts them all. Measured on the model's grid,
+    the gate ignores detection jitter at high camera rates. When more than half of the (two or
+    more) tracks measured at one update are too fast again right after such a restart, the input
+    is in the wrong units or at the wrong rate rather than glitching: the update restarts them and
+    raises ModelError ("accepted, no prediction"), as it does at every model step until the input
+    is fixed. (One jump, or two tracks swapping ids once, never raises.)
+Fresh results at the camera's rate (``retime=True``)
+    By default a result holds predictions made at the last grid point, up to one model step
+    (0.4 s at 2.5 Hz) old. With ``retime=True`` every update returns each track's last predicted
+    path re-timed to the update's own timestamp: ``time`` is the timestamp, ``times`` are
+    ``time + j / fps``, positions are interpolated linearly in time along the path from the
+    track's last window sample through its predicted points (extrapolated along the last
+    predicted step beyond the horizon). Tracks missing from the current model frame (occluded)
+    *coast* along their last prediction while their last detection is at most ``max_gap`` old;
+    ``StreamResult.coasting`` marks them and ``StreamResult.age`` gives, per track, the seconds
+    from the instant its prediction was made to ``time``. ``predict_fn`` still runs only when the
+    ready set changes.
 Eviction and bounds
     A track unseen for more than ``timeout`` seconds (default ``max_gap``: after that its
     history could not be continued anyway) is dropped on the next update, so memory
@@ -117,20 +141,36 @@ class StreamResult:
         positions: float32 ``(n, t_out, 2)``, read-only, row i for ``ids[i]``.
         observed: int64 ``(n,)``, real (not padded) samples in each window (``t_in``
             unless ``min_history < t_in``).
+        coasting: bool ``(n,)``, True for a track missing from the current model frame whose
+            last prediction is carried on (``retime=True`` only; all False otherwise).
+        age: float64 ``(n,)``, seconds from the instant each track's prediction was made to
+            ``time`` (0 unless ``retime=True``).
+        restarted: tuple of the track ids this update restarted because a detection implied
+            an implausible speed (``max_speed``); usually empty.
 
     Also a read-only mapping ``track_id -> positions (t_out, 2)``: ``len(r)``,
     ``id in r``, ``r[id]``, ``r.get(id)``, ``iter(r)`` (the ids), ``r.items()``.
     """
 
-    __slots__ = ("time", "ids", "times", "positions", "observed", "_index")
+    __slots__ = ("time", "ids", "times", "positions", "observed", "coasting", "age", "restarted", "_index")
 
     def __init__(self, time: float, ids: Tuple[Hashable, ...], times: np.ndarray,
-                 positions: np.ndarray, observed: np.ndarray) -> None:
-        for name, value in (("time", time), ("ids", ids), ("times", times),
-                            ("positions", positions), ("observed", observed), ("_index", None)):
+                 positions: np.ndarray, observed: np.ndarray, coasting: Optional[np.ndarray] = None,
+                 age: Optional[np.ndarray] = None, restarted: Tuple[Hashable, ...] = ()) -> None:
+        n = len(ids)
+        coasting = np.zeros(n, dtype=bool) if coasting is None else coasting
+        age = np.zeros(n) if age is None else age
+        for name, value in (("time", time), ("ids", ids), ("times", times), ("positions", positions),
+                            ("observed", observed), ("coasting", coasting), ("age", age),
+                            ("restarted", restarted), ("_index", None)):
             object.__setattr__(self, name, value)
-        for arr in (times, positions, observed):
+        for arr in (times, positions, observed, coasting, age):
             arr.setflags(write=False)  # (not .flags.writeable = ...: that drifts memory in numpy 2.x)
+
+    def _with_restarted(self, restarted: Tuple[Hashable, ...]) -> "StreamResult":
+        """The same predictions (shared, read-only arrays) naming this update's restarted tracks."""
+        return StreamResult(self.time, self.ids, self.times, self.positions, self.observed, self.coasting,
+                            self.age, restarted)
 
     def __setattr__(self, name: str, value: Any) -> None:
         raise AttributeError("StreamResult is read-only")
@@ -168,7 +208,8 @@ class StreamResult:
         return dict(self.items())
 
     def __repr__(self) -> str:
-        return "StreamResult(time=%r, n=%d, t_out=%d)" % (self.time, len(self.ids), self.times.shape[0])
+        return "StreamResult(time=%r, n=%d, t_out=%d, coasting=%d, restarted=%d)" % (
+            self.time, len(self.ids), self.times.shape[0], int(self.coasting.sum()), len(self.restarted))
 
 
 def _check_number(value: Any, what: str) -> float:
@@ -289,6 +330,10 @@ class TrackStream:
             constant-velocity back-extrapolation) or ``"repeat"`` (oldest sample repeated).
         max_tracks: hard bound on live tracks (default 10000); see the module notes.
         origin: time of grid point 0 (seconds); default the first accepted timestamp.
+        max_speed: units per second; a track whose detections imply more restarts (see
+            "Implausible jumps" in the module notes). None or ``inf`` (default): no gate.
+        retime: return every track's last prediction re-timed to each update's timestamp and
+            coast occluded tracks (see "Fresh results at the camera's rate").
 
     Timestamps are seconds (any float clock: video time, ``time.monotonic()``, epoch).
     See the module docstring for the full semantics.
@@ -297,7 +342,8 @@ class TrackStream:
     def __init__(self, predict_fn: PredictFn, t_in: int, t_out: int, fps: float, *,
                  max_gap: Optional[float] = None, timeout: Optional[float] = None,
                  min_history: Optional[int] = None, pad: str = "velocity",
-                 max_tracks: int = 10000, origin: Optional[float] = None) -> None:
+                 max_tracks: int = 10000, origin: Optional[float] = None,
+                 max_speed: Optional[float] = None, retime: bool = False) -> None:
         if not callable(predict_fn):
             raise InputError("predict_fn must be callable (windows (n, t_in, 2) -> (n, t_out, 2)), got %s"
                              % type(predict_fn).__name__)
@@ -320,6 +366,18 @@ class TrackStream:
             raise InputError("min_history must be an integer in 1..t_in=%d, got %s" % (t_in, _show(min_history)))
         if pad not in _PADS:
             raise InputError("pad must be one of %s, got %s" % (_PADS, _show(pad)))
+        if max_speed is not None:
+            if isinstance(max_speed, (bool, np.bool_)) or not isinstance(max_speed, numbers.Real) \
+                    or not float(max_speed) > 0:
+                raise InputError("max_speed must be a number > 0 (units per second) or None, got %s"
+                                 % _show(max_speed))
+            max_speed = float(max_speed)
+        if not isinstance(retime, (bool, np.bool_)):
+            raise InputError("retime must be True or False, got %s" % _show(retime))
+        self.max_speed = None if max_speed is None or max_speed == math.inf else max_speed
+        self.retime = bool(retime)
+        # the gate compares distances per grid step with this
+        self._max_step = None if self.max_speed is None else self.max_speed / fps
         self._predict_fn = predict_fn
         self.t_in, self.t_out, self.fps = int(t_in), int(t_out), fps
         self.max_gap, self.timeout, self.max_tracks = max_gap, timeout, int(max_tracks)
@@ -342,9 +400,16 @@ class TrackStream:
         self._last_p = np.zeros((0, 2))
         self._last_k = np.zeros(0, dtype=np.int64)  # grid index of the newest sample
         self._hlen = np.zeros(0, dtype=np.int64)  # contiguous samples ending at _last_k (<= t_in)
+        self._jumped = np.zeros(0, dtype=bool)  # restarted by the speed gate, no plausible step since
         self._serial = np.zeros(0, dtype=np.int64)  # changes whenever a slot's history restarts
         self._hist = np.zeros((0, self.t_in, 2))  # ring: sample k at [k % t_in]
         self._next_serial = 0
+        self._speed_restarts = 0
+        # retime: each slot's last prediction (grid index, serial, observed, window end + path)
+        self._pred_k = np.zeros(0, dtype=np.int64)
+        self._pred_serial = np.zeros(0, dtype=np.int64)
+        self._pred_obs = np.zeros(0, dtype=np.int64)
+        self._pred_path = np.zeros((0, self.t_out + 1, 2))
         self._cache: Optional[Tuple[int, np.ndarray, StreamResult]] = None
         self._cache_ids: Optional[Tuple[np.ndarray, Tuple[Hashable, ...]]] = None
 
@@ -361,8 +426,14 @@ class TrackStream:
         self._last_p = pad(self._last_p, 0.0)
         self._last_k = pad(self._last_k, _NO_SAMPLE)
         self._hlen = pad(self._hlen, 0)
+        self._jumped = pad(self._jumped, False)
         self._serial = pad(self._serial, -1)
         self._hist = pad(self._hist, 0.0)
+        if self.retime:
+            self._pred_k = pad(self._pred_k, _NO_SAMPLE)
+            self._pred_serial = pad(self._pred_serial, -1)
+            self._pred_obs = pad(self._pred_obs, 0)
+            self._pred_path = pad(self._pred_path, 0.0)
         self._slot_id.extend([None] * extra)
         self._free.extend(range(new - 1, old - 1, -1))  # pop() hands out low slots first
         self._cap = new
@@ -378,7 +449,10 @@ class TrackStream:
             self._last_u[idx] = np.inf
             self._last_k[idx] = _NO_SAMPLE
             self._hlen[idx] = 0
+            self._jumped[idx] = False
             self._serial[idx] = -1
+            if self.retime:
+                self._pred_k[idx] = _NO_SAMPLE
 
     # ---------------------------------------------------------------- updates
     def update(self, timestamp: float, detections: Mapping[Hashable, Tuple[float, float]]) -> StreamResult:
@@ -451,17 +525,74 @@ class TrackStream:
                 self._ids[ids[i]] = s
                 self._slot_id[s] = ids[i]
 
+        restarted: Tuple[Hashable, ...] = ()
         if n:
-            self._ingest(np.asarray(slots, dtype=np.intp), xy, u, K, on_grid, new_pos)
-        return self._predict(K)
+            jumped, repeated, measured = self._ingest(np.asarray(slots, dtype=np.intp), xy, u, K, on_grid,
+                                                      new_pos)
+            if jumped.size:
+                restarted = tuple([ids[i] for i in jumped.tolist()])
+                self._speed_restarts += len(restarted)
+                if measured.size >= 2 and 2 * repeated > measured.size:  # most tracks, step after step: units
+                    raise ModelError(
+                        "%d of the %d tracks measured at t=%r move faster than max_speed=%g units/s at every step "
+                        "(median speed %.3g): wrong units or frame rate? (they were restarted, the detections kept; "
+                        "a larger max_speed (--max-speed on the command line), or inf, accepts them)"
+                        % (repeated, measured.size, t, self.max_speed, float(np.median(measured)) * self.fps))
+        result = self._predict(K)
+        if self.retime:
+            result = self._retimed(u, K, t)
+        return result._with_restarted(restarted) if restarted else result
+
+    def _implausible(self, C: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float,
+                     K: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Per continuing track (slots C, last detections at grid units lu, new positions P): whether its
+        new grid samples would step farther than max_speed / fps (from its previous sample, or along the
+        segment from its previous detection), and the step it implies (NaN where nothing was measured)."""
+        out = np.zeros(C.size, dtype=bool)
+        step = np.full(C.size, np.nan)
+        ncross = K - np.floor(lu).astype(np.int64)
+        idx = np.flatnonzero(ncross > 0)  # no new sample yet: checked when the grid is crossed
+        if not idx.size:
+            return out, step
+        C, lu, P, nc = C[idx], lu[idx], P[idx], ncross[idx]
+        lp = self._last_p[C]
+        denom = u - lu  # > 0: a grid point lies in (lu, u]
+        seg = np.sqrt(np.square(P - lp).sum(1)) / denom  # distance per grid step along the segment
+        bad = (nc >= 2) & (seg > self._max_step)
+        first = lp + ((K - nc + 1 - lu) / denom)[:, None] * (P - lp)  # the first new sample
+        prev_k = K - nc
+        has_prev = (self._hlen[C] > 0) & (self._last_k[C] == prev_k)
+        link = np.sqrt(np.square(first - self._hist[C, prev_k % self.t_in]).sum(1))
+        bad |= has_prev & (link > self._max_step)
+        out[idx] = bad
+        measured = has_prev | (nc >= 2)
+        step[idx[measured]] = np.maximum(np.where(has_prev, link, 0.0), np.where(nc >= 2, seg, 0.0))[measured]
+        return out, step
 
     def _ingest(self, S: np.ndarray, P: np.ndarray, u: float, K: int, on_grid: bool,
-                new_pos: List[int]) -> None:
+                new_pos: List[int]) -> Tuple[np.ndarray, int, np.ndarray]:
+        """Add detections P of slots S; returns the positions (in S) of the tracks the speed gate restarted,
+        how many of them it had restarted at their previous step already, and the steps (per grid step) of
+        the tracks it measured."""
         t_in = self.t_in
         lu = self._last_u[S]
         fresh = (u - lu) > self.max_gap * self.fps + _SNAP  # gap too long: restart
         if new_pos:
             fresh[new_pos] = True
+        jumped = np.zeros(0, dtype=np.intp)
+        repeated, measured = 0, np.zeros(0)
+        if self._max_step is not None:
+            self._jumped[S[fresh]] = False  # new or after a long gap: a fresh start
+            cont = np.flatnonzero(~fresh)
+            if cont.size:
+                bad, steps = self._implausible(S[cont], lu[cont], P[cont], u, K)
+                jumped = cont[bad]
+                fresh[jumped] = True
+                seen = ~np.isnan(steps)
+                measured = steps[seen]
+                repeated = int(self._jumped[S[jumped]].sum())  # too fast again right after a restart
+                self._jumped[S[cont[seen & ~bad]]] = False
+                self._jumped[S[jumped]] = True
         C, luc, pc = S, lu, P
         if fresh.any():
             F = S[fresh]
@@ -499,6 +630,7 @@ class TrackStream:
                     self._last_k[H] = K
         self._last_u[S] = u
         self._last_p[S] = P
+        return jumped, repeated, measured
 
     def _predict(self, K: int) -> StreamResult:
         cap = self._cap
@@ -552,6 +684,12 @@ class TrackStream:
             bad = ~np.isfinite(positions).all(axis=(1, 2))
             raise ModelError("predict_fn returned non-finite positions for %d of %d tracks (e.g. %s)"
                              % (int(bad.sum()), r, _show(self._slot_id[int(ready[np.flatnonzero(bad)[0]])])))
+        if self.retime:
+            self._pred_k[ready] = K
+            self._pred_serial[ready] = serials
+            self._pred_obs[ready] = observed
+            self._pred_path[ready, 0] = windows[:, -1]
+            self._pred_path[ready, 1:] = positions
         prev = self._cache_ids
         if prev is not None and np.array_equal(prev[0], serials):
             ids = prev[1]  # the same tracks as last frame (the usual case): reuse the tuple
@@ -563,6 +701,27 @@ class TrackStream:
         result = StreamResult(time, ids, times, positions, observed)
         self._cache = (K, serials, result)
         return result
+
+    def _retimed(self, u: float, K: int, t: float) -> StreamResult:
+        """Every track's last prediction re-timed to the update's timestamp ``t`` (grid units u);
+        tracks not predicted at K coast while their last detection is within max_gap."""
+        cap = self._cap
+        times = t + self._steps / self.fps
+        sel = (self._pred_k[:cap] != _NO_SAMPLE) & (self._pred_serial[:cap] == self._serial[:cap]) \
+            & (self._last_u[:cap] >= u - self.max_gap * self.fps - _SNAP)
+        slots = np.flatnonzero(sel)
+        if not slots.size:
+            return StreamResult(t, (), times, np.zeros((0, self.t_out, 2), np.float32), np.zeros(0, np.int64))
+        k = self._pred_k[slots]
+        q = (u - k)[:, None] + self._steps[None, :]  # (m, t_out): instants in grid steps after each prediction
+        i = np.minimum(np.floor(q).astype(np.int64), self.t_out - 1)  # beyond the horizon: the last step
+        path = self._pred_path[slots]
+        rows = np.arange(slots.size)[:, None]
+        a, b = path[rows, i], path[rows, i + 1]
+        positions = (a + (q - i)[:, :, None] * (b - a)).astype(np.float32)
+        ids = tuple([self._slot_id[s] for s in slots.tolist()])
+        return StreamResult(t, ids, times, positions, self._pred_obs[slots].copy(), coasting=k != K,
+                            age=(u - k) / self.fps)
 
     # ------------------------------------------------------------- inspection
     def __len__(self) -> int:
@@ -581,6 +740,11 @@ class TrackStream:
     def track_ids(self) -> List[Hashable]:
         with self._lock:
             return list(self._ids)
+
+    @property
+    def speed_restarts(self) -> int:
+        """Tracks restarted so far because a detection implied more than ``max_speed``."""
+        return self._speed_restarts
 
     @property
     def capacity(self) -> int:
@@ -610,13 +774,16 @@ class TrackStream:
                 h, k = int(self._hlen[s]), int(self._last_k[s])
                 samples = self._hist[s, np.arange(k - h + 1, k + 1) % self.t_in] if h else np.zeros((0, 2))
                 tracks[tid] = (float(self._last_u[s]), tuple(self._last_p[s].tolist()), k, h,
-                               int(self._serial[s]), tuple(map(tuple, samples.tolist())))
+                               int(self._serial[s]), tuple(map(tuple, samples.tolist())), bool(self._jumped[s]))
+                if self.retime:
+                    tracks[tid] += (int(self._pred_k[s]), int(self._pred_serial[s]), int(self._pred_obs[s]),
+                                    tuple(self._pred_path[s].ravel().tolist()))
             cache = None
             if self._cache is not None:
                 cache = (self._cache[0], tuple(self._cache[1].tolist()), id(self._cache[2]))
             return {"origin": self._origin, "last_t": self._last_t, "tracks": tracks,
                     "next_serial": self._next_serial, "cap": self._cap, "free": sorted(self._free),
-                    "cache": cache}
+                    "cache": cache, "speed_restarts": self._speed_restarts}
 
     def reset(self) -> None:
         """Forget every track and the grid origin (as if newly constructed)."""

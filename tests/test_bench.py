@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from pishgu_edge import Predictor, get_domain
-from pishgu_edge.bench import PAPER_TABLE4, frame_sizes, synthetic_frames
 from pishgu_edge.cli import main
+from pishgu_edge.cli.bench import PAPER_TABLE4, TABLE4_ROW
+from pishgu_edge.registry import default_model
+from pishgu_edge.timing import frame_sizes, synthetic_frames
 
 FIELDS = {"domain", "model", "subjects_per_frame", "frames", "threads", "provider", "frame_ms", "per_sample_ms", "fps"}
 
@@ -21,7 +23,8 @@ def test_bench_writes_the_json_fields(tmp_path, capsys):
     res = _bench(tmp_path, "--domain", "ngsim", "--per-sample")
     assert FIELDS <= set(res)
     assert set(res["frame_ms"]) >= {"p50", "p90", "p99", "mean"}
-    assert res["domain"] == "ngsim" and res["model"] == "ngsim-paper" and res["frames"] == 5
+    # `ngsim` means the best own vehicle model: the authors' weights only work in their CS-LSTM frame.
+    assert res["domain"] == "ngsim" and res["model"] == default_model("ngsim") != "ngsim-paper" and res["frames"] == 5
     assert res["threads"] == 1 and res["provider"] == "CPUExecutionProvider"
     assert 1 <= res["subjects_min"] <= res["subjects_per_frame"] <= res["subjects_max"] <= 248
     assert res["frame_ms"]["p50"] > 0 and res["fps"] > 0 and res["per_sample_ms"] > 0
@@ -55,7 +58,13 @@ def test_synthetic_frames_are_plausible():
         for frame in frames:  # passes the Predictor's checks (speed in the model's units)
             assert frame.dtype == np.float32 and frame.shape[1:] == (domain.t_in, 2)
             assert np.isfinite(predictor.predict(frame)).all()
-    assert PAPER_TABLE4["NGSIM"]["samples_per_frame"] == 158
+
+
+@pytest.mark.parametrize("domain", sorted(TABLE4_ROW))
+def test_table4_row_agrees_with_the_domain_statistics(domain):
+    """Table 4's samples per frame and the domain's mean subjects per frame (which the synthetic
+    frames are drawn with) are the paper's figures from two places: they must agree."""
+    assert PAPER_TABLE4[TABLE4_ROW[domain]]["samples_per_frame"] == get_domain(domain).frame_subjects[0]
 
 
 @pytest.mark.parametrize("options,message", [

@@ -19,9 +19,11 @@ from pishgu_edge.datasets import (
     read_mot,
     read_sgan,
     read_us101,
+    read_vehicle_csv,
     sgan_windows,
     us101_split_of,
     us101_windows,
+    vehicle_windows,
     windows_from_rows,
 )
 from pishgu_edge.errors import DataError
@@ -353,7 +355,172 @@ def test_load_windows_dispatch(tmp_path):
     mot = _write(tmp_path / "m.txt", "1,3,10,20,4,8,0.9,-1,-1,-1\n")
     with pytest.raises(DataError, match="MOTChallenge"):
         load_windows(mot)
-    with pytest.raises(DataError, match="unknown data format"):
+    with pytest.raises(DataError, match="unknown format"):
         load_windows(_write(tmp_path / "j.json", "{}\n"))
     with pytest.raises(DataError, match="no such file"):
         load_windows(tmp_path / "missing.csv")
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding, absurd values (issue 10, defects 2 and 4)
+# ---------------------------------------------------------------------------------------------
+SGAN_OK = "0\t1\t1.0\t2.0\n10\t1\t1.5\t2.0\n"
+MOT_OK = "1,3,10,20,4,8,0.9,-1,-1,-1\n2,3,11,20,4,8,0.9,-1,-1,-1\n"
+US101_OK = "scenario,obstacle_id,time_step,x_m,y_m\nS,1,0,1.0,2.0\nS,1,1,1.5,2.0\n"
+VEHICLE_OK = "scenario,frame,id,x,y\nS,0,1,1.0,2.0\nS,1,1,1.5,2.0\n"
+READERS = {"sgan": (read_sgan, SGAN_OK), "mot": (read_mot, MOT_OK), "us101": (read_us101, US101_OK),
+           "vehicle": (read_vehicle_csv, VEHICLE_OK)}
+
+
+@pytest.mark.parametrize("kind", sorted(READERS))
+def test_a_byte_that_is_not_utf8_is_a_data_error_at_its_line(tmp_path, kind):
+    reader, text = READERS[kind]
+    lines = text.encode().splitlines(keepends=True)
+    path = tmp_path / "f.txt"
+    path.write_bytes(lines[0] + lines[1][:3] + b"\xff" + lines[1][3:] + b"".join(lines[2:]))
+    assert detect_kind(path) == kind
+    with pytest.raises(DataError, match=r"f\.txt:2: byte 0xff at column 4 is not UTF-8"):
+        reader(path)
+
+
+@pytest.mark.parametrize("kind", sorted(READERS))
+def test_a_byte_order_mark_is_accepted(tmp_path, kind):
+    reader, text = READERS[kind]
+    plain, marked = tmp_path / "plain.txt", tmp_path / "bom.txt"
+    plain.write_text(text)
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert detect_kind(marked) == kind
+    a, b = reader(plain), reader(marked)
+    np.testing.assert_array_equal(a.xy, b.xy)
+    np.testing.assert_array_equal(a.line, b.line)
+
+
+@pytest.mark.parametrize("kind, text, line", [
+    ("sgan", "0 1 1.0 2.0\n10 1 1e30 2.0\n", 2),
+    ("mot", "1,3,10,20,4,8\n2,3,1e30,20,4,8\n", 2),
+    ("mot", "1,3,10,20,1e300,8\n", 1),
+    ("us101", "scenario,obstacle_id,time_step,x_m,y_m\nS,1,0,1.0,-2e9\n", 2),
+    ("vehicle", "scenario,frame,id,x,y\nS,0,1,1.0,2.0\nS,1,1,3e12,2.0\n", 3),
+])
+def test_absurd_coordinates_are_a_data_error_for_every_reader(tmp_path, kind, text, line):
+    """One validation for eval and predict: a 1e30 coordinate used to give eval a 28-digit ADE."""
+    path = _write(tmp_path / "f.txt", text)
+    with pytest.raises(DataError, match=rf"f\.txt:{line}: coordinate .* is beyond \+-1e\+09"):
+        READERS[kind][0](path)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("1e20 1 1.0 2.0\n", r"a\.txt:1: frame id 1e\+20 is beyond \+-2\*\*53"),
+    ("0 -99999999999999999999 1.0 2.0\n", r"a\.txt:1: pedestrian id .* is beyond"),
+])
+def test_ids_beyond_exact_integers_are_a_data_error(tmp_path, text, match):
+    with pytest.raises(DataError, match=match):
+        read_sgan(_write(tmp_path / "a.txt", text))
+
+
+def test_unreadable_csv_rows_are_data_errors(tmp_path):
+    p = tmp_path / "v.csv"
+    p.write_bytes(b'scenario,frame,id,x,y\nS,0,1,1.0,2.0\n"S,1,1\r,1.0,2.0\n')
+    with pytest.raises(DataError, match=r"v\.csv:3"):
+        read_vehicle_csv(p)
+
+
+def test_detect_kind_on_things_that_are_not_files(tmp_path):
+    with pytest.raises(DataError, match="not a regular file"):
+        detect_kind("/dev/null")
+    with pytest.raises(DataError, match=r"no \*\.txt"):
+        detect_kind(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------
+# NGSIM urban-arterial vehicle CSVs (issue 9)
+# ---------------------------------------------------------------------------------------------
+def _vehicle_rows(n_veh=3, steps=45, scen="S", offset=0):
+    return [f"{scen},{t + offset},{v + 1},{t * 1.1 + v:.3f},{-t * 0.5:.3f}\n"
+            for t in range(steps) for v in range(n_veh)]
+
+
+def test_vehicle_windows_follow_the_us101_rule_exactly(tmp_path):
+    """The same rows as a US-101 CSV and as a vehicle CSV give the same windows (one code path)."""
+    rows = _vehicle_rows() + _vehicle_rows(n_veh=1, scen="T") + _vehicle_rows(n_veh=4, steps=52, scen="U", offset=3)
+    random.Random(1).shuffle(rows)
+    veh = _write(tmp_path / "v.csv", "scenario,frame,id,x,y\n" + "".join(rows))
+    us = _write(tmp_path / "u.csv", "scenario,time_step,obstacle_id,x_m,y_m\n" + "".join(rows))
+    w, ref = vehicle_windows(veh), us101_windows(us, split="all")
+    _check_windows(w)
+    assert (w.t_in, w.t_out) == (15, 25)
+    np.testing.assert_array_equal(w.obs, ref.obs)
+    np.testing.assert_array_equal(w.fut, ref.fut)
+    np.testing.assert_array_equal(w.track, ref.track)
+    np.testing.assert_array_equal(w.scene_frame, ref.scene_frame)
+    assert ref.scene_source == ("S", "S", "U", "U", "U") and w.scene_source == (str(veh),) * 5
+    # windows start at each scenario's first frame (U: 3), every 5; T has one vehicle
+    assert list(w.scene_frame) == [0, 5, 3, 8, 13] and list(w.scene_sizes()) == [3, 3, 4, 4, 4]
+
+
+def test_vehicle_folder_reading_and_dispatch(tmp_path):
+    d = tmp_path / "lankershim"
+    d.mkdir()
+    _write(d / "b.csv", "scenario,frame,id,x,y\n" + "".join(_vehicle_rows(scen="b")))
+    _write(d / "a.csv", "\ufeffscenario,frame,id,x,y\n" + "".join(_vehicle_rows(n_veh=2, steps=40, scen="a")))
+    assert detect_kind(d) == detect_kind(d / "a.csv") == "vehicle"
+    assert default_domain(d).name == "vehicle"
+    w = load_windows(d, "us101")
+    assert w.scene_source == (str(d / "a.csv"), str(d / "b.csv"), str(d / "b.csv"))
+    assert w.n_samples == 2 + 3 + 3
+    assert load_windows(d).n_samples == w.n_samples  # the 'vehicle' domain: 15 -> 25 at 10 Hz
+    with pytest.raises(DataError, match=r"10 Hz in m; 'zara1' expects 2.5 Hz"):
+        load_windows(d, "zara1")
+    assert load_windows(d, "zara1", check=False).t_in == 8
+    _write(d / "c.txt", "0 1 2 3\n")
+    with pytest.raises(DataError, match=r"both \*\.txt and \*\.csv"):
+        detect_kind(d)
+    e = tmp_path / "us"
+    e.mkdir()
+    _write(e / "x.csv", HEADER + "".join(_us_rows()))
+    with pytest.raises(DataError, match="a folder of CSV files must hold a vehicle CSV"):
+        detect_kind(e)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("scenario,frame,x,y\nS,0,1,2\n", r"v\.csv:1: missing column\(s\) id"),
+    ("scenario,frame,id,x,y\nS,0,1,1.0,2.0\nS,3,2,1,1\nS,0,1,1.0,2.5\n", r"v\.csv:4: duplicate row for scenario S, "
+                                                                         r"id 1, frame 0 \(also line 2\)"),
+    ("scenario,frame,id,x,y\nS,0.5,1,1.0,2.0\n", r"v\.csv:2: frame 0\.5 is not an integer"),
+    ("scenario,frame,id,x,y\nS,0,1.5,1.0,2.0\n", r"v\.csv:2: id 1\.5 is not an integer"),
+    ("scenario,frame,id,x,y\nS,0,1,nan,2.0\n", r"v\.csv:2: non-finite"),
+    ("scenario,frame,id,x,y\nS,0,1,one,2.0\n", r"v\.csv:2: expected numbers in id, frame, x, y"),
+    ("scenario,frame,id,x,y\nS,0,1\n", r"v\.csv:2: expected 5 fields, got 3"),
+    ("scenario,frame,id,x,y\n,0,1,1,1\n", r"v\.csv:2: empty scenario name"),
+    ("", "empty file"),
+])
+def test_vehicle_csv_errors(tmp_path, text, match):
+    with pytest.raises(DataError, match=match):
+        read_vehicle_csv(_write(tmp_path / "v.csv", text))
+
+
+def test_shared_vehicle_sets(shared):
+    """The real files: every window follows the rule (checked against a plain loop on one scene)."""
+    base = shared / "data" / "extra" / "vehicle"
+    if not base.is_dir():
+        pytest.skip("no ../shared/data/extra/vehicle")
+    for name in ("lankershim", "peachtree"):
+        w = load_windows(base / name)
+        _check_windows(w)
+        assert w.n_samples > 500 and w.scene_sizes().min() >= 2 and np.all(w.scene_frame % 5 == 0)
+        assert len(set(w.scene_source)) == len(list((base / name).glob("*.csv")))
+    f = base / "peachtree" / "peachtree_01.csv"
+    rows = np.genfromtxt(f, delimiter=",", skip_header=1, usecols=(1, 2, 3, 4))
+    present = {}
+    for frame, vid, x, y in rows:
+        present.setdefault(int(vid), {})[int(frame)] = (x, y)
+    expect = []
+    for start in range(0, int(rows[:, 0].max()) + 1, 5):
+        kept = [v for v in sorted(present) if all(start + k in present[v] for k in range(40))]
+        if len(kept) >= 2:
+            expect.append((start, kept))
+    w = vehicle_windows(f)
+    assert [(sc.first_frame, list(sc.track)) for sc in w.scenes()] == expect
+    sc = w.get_scene(0)
+    v = int(sc.track[0])
+    np.testing.assert_allclose(sc.obs[0], [present[v][sc.first_frame + k] for k in range(15)], rtol=1e-6)

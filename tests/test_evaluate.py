@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from shared_figures import CV_TEST as CV_TABLE
 
+from pishgu_edge.cli.eval import add_cli, run
 from pishgu_edge.datasets import sgan_windows, us101_windows
 from pishgu_edge.domains import get_domain
 from pishgu_edge.errors import InputError, ModelError
-from pishgu_edge.evaluate import add_cli, cv_predict_fn, evaluate, predict_windows, run, score
+from pishgu_edge.evaluate import cv_predict_fn, evaluate, predict_windows, score
 from pishgu_edge.metrics import constant_velocity
 
 
@@ -157,3 +158,113 @@ def test_cli_bundled_model(shared, tmp_path):
     res = json.loads(out.read_text())
     assert (res["samples"], res["scenes"]) == (181, 70)
     assert np.isfinite(res["ade"]) and res["ade"] < 3.0
+
+
+# ------------------------------------------------------------------ issue 10
+def _main(argv):
+    from pishgu_edge.cli import main
+
+    return main(argv)
+
+
+def test_eval_refuses_data_whose_rate_or_units_cannot_match_the_card(tmp_path, capsys):
+    """us101 (10 Hz) on 2.5 FPS pedestrians used to print an ADE from 40-frame windows; virat-paper (pixels)
+    on metres an ADE "in px"."""
+    d = tmp_path / "hotel" / "test"
+    d.mkdir(parents=True)
+    (d / "toy.txt").write_text("".join(f"{f * 10}\t{i}\t{f * 0.3 * i:.2f}\t{i:.2f}\n"
+                                       for f in range(45) for i in (1, 2)))
+    for model, match in (("us101", "Social-GAN text is sampled at 2.5 Hz in m; 'us101' expects 10 Hz in m"),
+                         ("virat-paper", "'virat' expects 2.5 Hz in px")):
+        assert _main(["eval", "--model", model, "--data", str(d)]) == 2
+        err = capsys.readouterr().err
+        assert match in err and "--allow-mismatch" in err
+    assert _main(["eval", "--model", "us101", "--data", str(d), "--allow-mismatch"]) == 0
+    assert "ADE" in capsys.readouterr().out
+    assert _main(["eval", "--baseline", "cv", "--domain", "us101", "--data", str(d)]) == 2
+    assert "expects 10 Hz" in capsys.readouterr().err
+
+
+def test_eval_and_predict_reject_absurd_values_alike(tmp_path, capsys):
+    src = tmp_path / "big.txt"
+    src.write_text("".join(f"{f * 10}\t{i}\t{(1e30 if (f, i) == (5, 2) else f * 0.3):.6g}\t{i}\n"
+                           for f in range(25) for i in (1, 2)))
+    errors = []
+    for argv in (["eval", "--baseline", "cv", "--data", str(src)],
+                 ["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv")]):
+        assert _main(argv) == 2
+        errors.append(capsys.readouterr().err.split("error: ", 1)[1])
+    assert errors[0] == errors[1] and "big.txt:12: coordinate 1e+30 is beyond +-1e+09" in errors[0]
+
+
+@pytest.mark.parametrize("command", ["eval", "bench"])
+def test_non_utf8_data_is_a_clear_error(tmp_path, capsys, command):
+    src = tmp_path / "bytes.txt"
+    src.write_bytes(b"0\t1\t1.0\t2.0\n10\t1\t1.5\t2\xc3(\n")
+    argv = ["eval", "--baseline", "cv", "--data", str(src)] if command == "eval" else \
+        ["bench", "--model", "zara1-paper", "--data", str(src), "--frames", "1"]
+    assert _main(argv) == 2
+    err = capsys.readouterr().err
+    assert "bytes.txt:2: byte 0xc3 at column 11 is not UTF-8" in err and "Traceback" not in err
+
+
+def test_eval_on_a_folder_prints_and_saves_a_per_file_breakdown(tmp_path, capsys):
+    d = tmp_path / "zara1" / "test"
+    d.mkdir(parents=True)
+    (d / "a.txt").write_text("".join(f"{f * 10}\t{i}\t{f * 0.3 * i:.2f}\t{(f % 3) * 0.1 + i:.2f}\n"
+                                     for f in range(26) for i in (1, 2, 3)))
+    (d / "b.txt").write_text("".join(f"{f * 10}\t{i}\t{f * 0.2:.2f}\t{i - f * 0.25:.2f}\n"
+                                     for f in range(30) for i in (4, 5)))
+    (d / "lonely.txt").write_text("".join(f"{f * 10}\t9\t{f * 0.4:.2f}\t0\n" for f in range(40)))
+    out = tmp_path / "r.json"
+    assert _main(["eval", "--baseline", "cv", "--data", str(d), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "per file (m):" in text and "lonely.txt" in text
+    res = json.loads(out.read_text())
+    files = {f["file"].rsplit("/", 1)[1]: f for f in res["files"]}
+    assert list(files) == ["a.txt", "b.txt", "lonely.txt"]
+    for name in ("a.txt", "b.txt"):
+        alone = evaluate(cv_predict_fn(12), sgan_windows(d / name), "zara1")
+        assert (files[name]["samples"], files[name]["scenes"]) == (alone["samples"], alone["scenes"])
+        assert files[name]["ade"] == pytest.approx(alone["ade"]) and files[name]["fde"] == pytest.approx(alone["fde"])
+    assert files["lonely.txt"] == {"file": str(d / "lonely.txt"), "samples": 0, "scenes": 0, "ade": None, "fde": None}
+    assert sum(f["samples"] for f in files.values()) == res["samples"]
+    assert _main(["eval", "--baseline", "cv", "--data", str(d / "a.txt"), "--json", str(out)]) == 0
+    assert "files" not in json.loads(out.read_text()) and "per file" not in capsys.readouterr().out
+
+
+def test_eval_explains_why_there_are_no_windows(tmp_path, capsys):
+    src = tmp_path / "one.txt"
+    src.write_text("".join(f"{f * 10}\t1\t{f * 0.4:.2f}\t0\n" for f in range(40)))  # one pedestrian
+    assert _main(["eval", "--baseline", "cv", "--data", str(src)]) == 2
+    err = capsys.readouterr().err
+    assert "no windows to score" in err and "8 + 12 = 20 consecutive frames (8 s at 2.5 Hz)" in err
+    assert "at least 2 subjects" in err and "a single subject" in err
+
+
+def test_eval_vehicle_csvs_with_the_us101_model(tmp_path, capsys):
+    d = tmp_path / "peachtree"
+    d.mkdir()
+    for name, n in (("p1", 3), ("p2", 2)):
+        (d / f"{name}.csv").write_text("scenario,frame,id,x,y\n" + "".join(
+            f"{name},{t},{v},{t * 1.1 + 3 * v:.3f},{-t * 0.5 + v:.3f}\n" for t in range(50) for v in range(n)))
+    out = tmp_path / "r.json"
+    assert _main(["eval", "--model", "us101", "--data", str(d), "--json", str(out)]) == 0
+    capsys.readouterr()
+    res = json.loads(out.read_text())
+    assert res["domain"] == "us101" and res["samples"] == 3 * 3 + 3 * 2 and len(res["rmse"]) == 5
+    assert [f["samples"] for f in res["files"]] == [9, 6]
+    assert _main(["eval", "--baseline", "cv", "--data", str(d / "p1.csv")]) == 0
+    assert "vehicle" in capsys.readouterr().out
+
+
+def test_eval_the_shared_vehicle_sets(shared, tmp_path, capsys):
+    base = shared / "data" / "extra" / "vehicle" / "peachtree"
+    if not base.is_dir():
+        pytest.skip("no ../shared/data/extra/vehicle")
+    out = tmp_path / "r.json"
+    assert _main(["eval", "--model", "us101", "--data", str(base), "--json", str(out)]) == 0
+    capsys.readouterr()
+    res = json.loads(out.read_text())
+    assert len(res["files"]) == 11 and sum(f["samples"] for f in res["files"]) == res["samples"] > 500
+    assert 0.2 < res["ade"] < 5.0

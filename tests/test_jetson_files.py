@@ -17,15 +17,6 @@ DOCKERFILE = ROOT / "Dockerfile.jetson"
 SCRIPTS = [ROOT / "jetson" / "check_wheels.sh", ROOT / "jetson" / "qemu_smoke.sh", ROOT / ".ci" / "arm_checks.sh"]
 
 
-def _pyproject():
-    try:
-        import tomllib
-    except ImportError:  # Python < 3.11
-        tomllib = pytest.importorskip("tomli")
-    with open(ROOT / "pyproject.toml", "rb") as f:
-        return tomllib.load(f)
-
-
 def _instructions():
     """Dockerfile instructions as (KEYWORD, argument) with line continuations joined."""
     text = re.sub(r"\\\n", " ", DOCKERFILE.read_text())
@@ -44,41 +35,53 @@ def test_dockerfile_is_arm64_only():
     assert all(arg.startswith("--platform=linux/arm64 ") for arg in froms), froms
 
 
-def test_dockerfile_entrypoint_and_default_command():
+def test_dockerfile_entrypoint_and_default_command(pyproject):
     ins = _instructions()
     entry = [json.loads(arg) for key, arg in ins if key == "ENTRYPOINT"]
     cmd = [json.loads(arg) for key, arg in ins if key == "CMD"]
     assert entry[-1] == ["pishgu-edge"]
     assert cmd[-1] == ["bench", "--domain", "ngsim"]
-    assert "pishgu-edge" in _pyproject()["project"]["scripts"]
+    assert "pishgu-edge" in pyproject["project"]["scripts"]
 
 
-def test_dockerfile_installs_runtime_dependencies_only():
+def test_dockerfile_installs_runtime_dependencies_only(pyproject):
     runs = " ".join(arg for key, arg in _instructions() if key == "RUN")
     assert "--only-binary=:all:" in runs
     for word in ("torch", "onnxruntime-gpu", "cuda", "[train]", "[dev]", "requirements"):
         assert word not in runs.lower(), word
-    deps = " ".join(_pyproject()["project"]["dependencies"])
+    deps = " ".join(pyproject["project"]["dependencies"])
     assert "numpy" in deps and "onnxruntime" in deps
 
 
-def test_dockerfile_copies_what_the_build_needs():
-    copied = " ".join(arg for key, arg in _instructions() if key == "COPY" and "--from" not in arg)
-    proj = _pyproject()
-    need = ["pyproject.toml"]
-    readme = proj["project"].get("readme")
-    if isinstance(readme, str):
-        need.append(readme)
-    need += proj.get("tool", {}).get("setuptools", {}).get("packages", ["pishgu_edge"])
+def _copied_sources():
+    """Build-context sources of the COPY instructions (not COPY --from=stage), trailing / dropped."""
+    out = []
+    for key, arg in _instructions():
+        words = arg.split()
+        if key == "COPY" and not any(w.startswith("--from") for w in words):
+            out += [w.rstrip("/") for w in words if not w.startswith("--")][:-1]
+    return out
+
+
+def test_dockerfile_copies_the_runtime_only(pyproject):
+    """The image is built from pyproject.toml, the README and the runtime package: nothing of the
+    training side (export/), tests or benchmarks, and no COPY of the whole context."""
+    packages = pyproject["tool"]["setuptools"]["packages"]
+    assert {p.split(".")[0] for p in packages} == {"pishgu_edge"}, packages
+    need = {"pyproject.toml", pyproject["project"]["readme"], "pishgu_edge"}
+    assert sorted(_copied_sources()) == sorted(need)
     for path in need:
-        assert re.search(r"(^|\s)" + re.escape(path) + r"(\s|/|$)", copied), f"{path} is not COPYed"
         assert (ROOT / path).exists(), path
 
 
-def test_default_command_domain_exists():
-    from pishgu_edge.domains import DOMAINS
+def test_default_command_is_a_valid_invocation():
+    """The image's CMD parses with the real command line and its domain has a bundled model."""
+    from pishgu_edge.cli import build_parser
+    from pishgu_edge.registry import bundled_models, default_model
 
-    assert "ngsim" in DOMAINS
+    cmd = [json.loads(arg) for key, arg in _instructions() if key == "CMD"][-1]
+    args = build_parser().parse_args(cmd)
+    assert args.command == "bench" and default_model(args.domain) in bundled_models()
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)

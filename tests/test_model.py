@@ -46,12 +46,17 @@ def test_frames_in_a_batch_stay_separate():
     assert (mixed - alone).abs().max() > 1e-5
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(n=st.integers(1, 12), seed=st.integers(0, 2**16),
-       frame=st.sampled_from(["absolute", "last", "heading", "heading+interaction"]))
+       frame=st.sampled_from(["absolute", "last", "heading", "heading+interaction", "heading+local"]))
 def test_permuting_subjects_permutes_predictions(n, seed, frame):
-    model = (_random_model(frame="heading", interaction=16, interaction_range=3.0) if frame.endswith("interaction")
-             else _random_model(frame=frame))
+    if frame == "heading+local":
+        model = _random_model(frame="heading", interaction=16, interaction_range=3.0, neighbour_radius=4.0,
+                              max_neighbours=3)
+    elif frame == "heading+interaction":
+        model = _random_model(frame="heading", interaction=16, interaction_range=3.0)
+    else:
+        model = _random_model(frame=frame)
     rng = np.random.default_rng(seed)
     x = torch.from_numpy(rng.normal(0, 3, (n, 8, 2)).astype(np.float32).cumsum(1))
     perm = torch.from_numpy(rng.permutation(n))
@@ -59,10 +64,10 @@ def test_permuting_subjects_permutes_predictions(n, seed, frame):
         assert torch.allclose(model(x)[perm], model(x[perm]), atol=1e-4)
 
 
-@pytest.mark.parametrize("interaction", [0, 16])
-def test_heading_frame_is_rotation_equivariant(interaction):
+@pytest.mark.parametrize("interaction,radius,floor", [(0, 0.0, 0.0), (16, 0.0, 0.0), (16, 4.0, 0.0), (16, 4.0, 0.1)])
+def test_heading_frame_is_rotation_equivariant(interaction, radius, floor):
     model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
-                          interaction_range=3.0)
+                          interaction_range=3.0, neighbour_radius=radius, speed_floor=floor)
     rng = np.random.default_rng(1)
     x = torch.from_numpy(rng.normal(0, 1, (6, 8, 2)).astype(np.float32).cumsum(1))
     angle = 0.7
@@ -85,3 +90,26 @@ def test_interaction_frames_in_a_batch_stay_separate_and_count_parameters():
     h = 32
     assert count_parameters(Pishgu(PishguConfig(15, 25, frame="heading", interaction=h))) == \
         base + 5 * h + h * h + h + h * 30 + 30 <= 150_000
+
+
+@pytest.mark.parametrize("interaction", [0, 16])
+def test_a_subject_beyond_the_radius_changes_no_prediction(interaction):
+    radius = 5.0
+    model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
+                          interaction_range=3.0, neighbour_radius=radius, max_neighbours=8)
+    rng = np.random.default_rng(2)
+    crowd = rng.uniform(0, 6, (6, 1, 2)) + np.cumsum(rng.normal(0, 0.3, (6, 8, 2)), 1)
+    last = crowd[:, -1]
+    far_point = last.mean(0) + np.array([60.0, 0.0])
+    loner = far_point + np.cumsum(rng.normal(0, 0.3, (1, 8, 2)), 1)
+    loner += far_point - loner[:, -1]  # ends exactly at far_point
+    assert np.linalg.norm(last - far_point, axis=1).min() > radius
+    model = model.double()  # float64: float32 products may round differently for another n
+    x = torch.from_numpy(crowd)
+    with torch.no_grad():
+        alone = model(x)
+        together = model(torch.cat([x, torch.from_numpy(loner)]))[:6]
+        near = x[:1] + 1.0  # a seventh subject among them does change predictions
+        moved = model(torch.cat([x, near]))[:6]
+    assert (together - alone).abs().max() < 1e-9
+    assert (moved - alone).abs().max() > 1e-7  # float64 rounding is ~1e-15

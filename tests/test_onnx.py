@@ -1,4 +1,6 @@
 """The ONNX contract: raw positions in, absolute futures out, same function as torch for any n."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -41,15 +43,25 @@ def _trained_looking(config, seed=0):
     PishguConfig(t_in=15, t_out=25, frame="heading", cv_residual=True, output_activation=False, interaction=32),
     PishguConfig(frame="heading", output_activation=True, interaction=8, interaction_range=3.0,
                  interaction_step_scale=5.0),
-], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}")
+    PishguConfig.edge(8, 12, interaction=16, interaction_range=3.0, neighbour_radius=4.0, max_neighbours=6),
+    PishguConfig.edge(15, 25, neighbour_radius=30.0, max_neighbours=8),
+    PishguConfig.edge(8, 12, speed_floor=0.1, interaction=8, neighbour_radius=4.0, max_neighbours=4),
+    PishguConfig(frame="heading", speed_floor=0.2, output_activation=True),
+], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
+                 f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
     diff = export(model, _spec(config), path, check_sizes=SIZES)  # runs onnx.checker (full) and compare
     assert set(SIZES) <= set(diff) and diff["rel"] < 1e-4 and diff["rounding"] < 4.0
     proto = onnx.load(str(path))
-    (inp,), (out,) = proto.graph.input, proto.graph.output
+    (inp, *lists), (out,) = proto.graph.input, proto.graph.output
     assert [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim] == ["n", config.t_in, 2]
+    if config.neighbour_radius:
+        assert [d.dim_param or d.dim_value for d in lists[0].type.tensor_type.shape.dim] == \
+            ["n", config.max_neighbours]
+    else:
+        assert not lists
     assert [d.dim_param or d.dim_value for d in out.type.tensor_type.shape.dim] == ["n", config.t_out, 2]
     # Through the runtime, as shipped: the card travels in the file.
     predictor = Predictor(path)
@@ -81,3 +93,87 @@ def test_interaction_term_matters_and_is_off_by_default():
     assert not any(k.startswith("inter_") for k in Pishgu(PishguConfig.edge(15, 25)).state_dict())
     with pytest.raises(ValueError):
         PishguConfig(frame="last", interaction=8)
+
+
+# ---- one builder function per block of Pishgu.forward, each against its torch method -----------------
+BLOCK_CONFIGS = [PishguConfig.paper(8, 12), PishguConfig.edge(15, 25), PishguConfig(frame="last", cv_residual=True),
+                 PishguConfig(frame="heading", output_activation=True, interaction=8, interaction_range=3.0),
+                 PishguConfig.edge(8, 12, interaction=8, interaction_range=3.0, neighbour_radius=5.0, max_neighbours=3,
+                                   speed_floor=0.1)]
+
+
+@pytest.mark.parametrize("config", BLOCK_CONFIGS,
+                         ids=lambda c: f"{c.frame}-{c.t_in}-int{c.interaction}-r{c.neighbour_radius:g}")
+def test_every_graph_block_matches_its_torch_block(config):
+    import onnxruntime as ort
+
+    from export.model import conv_rows, step_displacements
+    from export.onnx_export import _model, blocks, graph_inputs
+
+    model = _trained_looking(config)
+    g, out = blocks(model)
+    gated, gate = out["cbam3"]
+    tensors = {"src": out["frame"].src, "encode": out["encode"], "first_conv": out["first_conv"],
+               "cbam1": out["cbam1"], "conv2": out["conv2"], "cbam2": out["cbam2"], "conv3": out["conv3"],
+               "gated3": gated, "gate3": gate, "future_flat": out["future"]}
+    if out["frame"].axes:
+        tensors["axes"] = out["frame"].axes
+    session = ort.InferenceSession(_model(g, config, tensors).SerializeToString(), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(5)
+    positions = (rng.normal(0, 4, (9, 1, 2)) + np.cumsum(rng.normal(0, 0.5, (9, config.t_in, 2)), 1)).astype(np.float32)
+    feed = graph_inputs(config, positions)
+    got = dict(zip(tensors, session.run(list(tensors), feed)))
+    lists = torch.from_numpy(feed["neighbours"]) if "neighbours" in feed else None
+
+    t, slope = config.t_in, config.negative_slope
+    _, h2, h3 = conv_rows(t)
+    p = torch.from_numpy(positions)
+    with torch.no_grad():
+        x, undo = model.to_frame(p)
+        disp = step_displacements(x)
+        extra = model.interaction_term(p, neighbours=lists)
+        g_torch = model.encode(x, disp, extra=extra, neighbours=lists)
+        c1 = model.first_conv(disp, g_torch)
+        b1 = model.cbam1(c1)
+        c2 = model.pair_conv(b1, model.conv2Db, h2)
+        b2 = model.cbam2(c2)
+        c3 = model.pair_conv(b2, model.conv2Dc, h3)
+        b3 = model.cbam3(c3)
+        future = model(p)
+
+    def close(a, b, what):
+        b = b.numpy().reshape(a.shape)
+        assert np.allclose(a, b, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(b).max())), what
+
+    close(got["src"] @ out["frame"].pre.astype(np.float32), x.reshape(9, -1), "to_frame")
+    if "axes" in got:
+        u = undo[1][0]  # scaled by 1 / speed with speed_floor; the graph keeps the unit heading apart
+        close(got["axes"], u / u.norm(dim=-1, keepdim=True), "to_frame heading axes")
+    gin = got["encode"][:, : 2 * t] + got["encode"][:, 2 * t:]
+    if extra is not None:
+        gin = gin + extra.numpy()
+    close(np.where(gin > 0, gin, slope * gin), g_torch, "encode")
+    close(got["first_conv"], c1, "first_conv")
+    close(got["cbam1"], b1[:, : 2 * h2], "cbam1 (rows the next conv reads)")
+    close(got["conv2"], c2, "pair_conv 2")
+    close(got["cbam2"], b2[:, : 2 * h3], "cbam2")
+    close(got["conv3"], c3, "pair_conv 3")
+    close(got["gated3"] * got["gate3"], b3, "cbam3 (gated map times spatial gate)")
+    close(got["future_flat"], future, "head + from_frame")
+
+
+def test_a_shrunk_residual_moves_the_export_towards_constant_velocity(tmp_path):
+    from pishgu_edge.metrics import constant_velocity
+
+    config = PishguConfig.edge(8, 12, interaction=8, neighbour_radius=5.0, speed_floor=0.1)
+    model = _trained_looking(config)
+    x = np.cumsum(np.random.default_rng(6).normal(0, 0.4, (9, 8, 2)), 1).astype(np.float32)
+    outputs = {}
+    for alpha in (0.0, 0.5, 1.0):
+        shrunk = Pishgu(replace(config, residual_scale=alpha)).eval()
+        shrunk.load_state_dict(model.state_dict())
+        export(shrunk, _spec(config), tmp_path / f"a{alpha}.onnx", check_sizes=(1, 9))
+        outputs[alpha] = Predictor(tmp_path / f"a{alpha}.onnx").predict(x)
+    assert np.allclose(outputs[0.0], constant_velocity(x, 12), atol=1e-4)  # no residual: constant velocity
+    assert np.allclose(outputs[0.5], (outputs[0.0] + outputs[1.0]) / 2, atol=1e-4)  # linear in alpha
+    assert np.abs(outputs[1.0] - outputs[0.0]).max() > 1e-2

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from pishgu_edge.cli import main
-from pishgu_edge.predict_cli import auto_frame_step, detect_format
+from pishgu_edge.cli.predict import auto_frame_step
+from pishgu_edge.datasets import detect_kind
 from pishgu_edge.predictor import Predictor
 
 
@@ -225,7 +226,7 @@ def test_format_helpers(tmp_path):
     assert auto_frame_step(np.array([5, 5])) == 1
     (tmp_path / "a").write_text("\n1,2,3,4,5,6,1,-1,-1,-1\n")
     (tmp_path / "b").write_text("0\t1\t2.5\t3.5\n")
-    assert detect_format(tmp_path / "a") == "mot" and detect_format(tmp_path / "b") == "sgan"
+    assert detect_kind(tmp_path / "a") == "mot" and detect_kind(tmp_path / "b") == "sgan"
 
 
 @pytest.mark.parametrize("content, extra, match", [
@@ -264,7 +265,9 @@ def test_pixels_into_metres_model_names_frame(tmp_path, capsys):
     src.write_text(text)
     assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err
-    assert "frame 85" in err and "median speed" in err
+    # the stream's gate restarts both tracks at the second model step (frame 13 at 30 FPS) and calls it a
+    # units error when they are too fast again at the third (frame 25), long before a window is full (85)
+    assert "frame 25" in err and "median speed" in err and "wrong units" in err and "--max-speed" in err
 
 
 @pytest.mark.parametrize("argv", [["--every", "0"], ["--fps-in", "-3"], ["--frame-step", "x"], ["--format", "csv"]])
@@ -306,3 +309,131 @@ def test_real_zara1_sequence(shared, tmp_path, zara1, capsys):
         want = zara1.predict(np.array(windows, np.float32))
         for i, tid in enumerate(ids):
             np.testing.assert_allclose(got[tid][1], want[i], atol=6e-5)
+
+
+# ------------------------------------------------------------------ issue 10
+def _pets_file(path, bad_track=False):
+    """Social-GAN layout, PETS-style: every track steps by 2 frame ids, tracks start on odd and even frames."""
+    lines = []
+    for k in range(14):
+        lines.append(f"{2 * k}\t1\t{0.5 * k:.2f}\t0.00\n")
+        lines.append(f"{2 * k + 1}\t2\t0.00\t{0.45 * k + 0.225:.3f}\n")
+        if bad_track and k < 6:
+            lines.append(f"{3 * k}\t3\t4.00\t{0.4 * k:.2f}\n")
+    path.write_text("".join(sorted(lines, key=lambda s: int(s.split()[0]))))
+    return path
+
+
+def test_frame_step_auto_from_each_tracks_own_steps(tmp_path, zara1, capsys):
+    """Before: the distinct frame ids differ by 1, so auto picked 1 and ran at half speed."""
+    frames = np.r_[np.arange(0, 28, 2), np.arange(1, 28, 2)]
+    tracks = np.r_[np.ones(14), np.full(14, 2)]
+    assert auto_frame_step(frames, tracks) == 2 and auto_frame_step(frames) == 1
+    src, out = _pets_file(tmp_path / "pets.txt"), tmp_path / "p.csv"
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out)]) == 0
+    assert "frame ids step by 2 at 2.5 FPS" in capsys.readouterr().out
+    blocks = _blocks(_read_csv(out))
+    first = min(blocks)
+    assert first == (pytest.approx(14 / 5.0), 14)  # track 1's 8th sample: frame 14 = 2.8 s
+    assert sorted(blocks[first]) == [1]  # track 2 is half a step behind (frame 15 = 3.0 s): not yet
+    x = np.array([[0.5 * k, 0.0] for k in range(8)], np.float32)
+    np.testing.assert_allclose(blocks[first][1][1], zara1.predict(x[None])[0], atol=1e-4)
+
+
+def test_frame_step_auto_refuses_tracks_that_disagree(tmp_path, capsys):
+    src = _pets_file(tmp_path / "pets.txt", bad_track=True)
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "pets.txt: --frame-step auto: track 3 steps by 3 frame ids (frame 0 -> 3), no multiple of 2" in err
+    assert "give --frame-step" in err
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv"),
+                 "--frame-step", "1"]) == 0
+
+
+def test_frame_step_auto_keeps_gappy_tracks():
+    frames = np.array([0, 10, 20, 40, 50, 0, 20, 100, 110])
+    tracks = np.array([1, 1, 1, 1, 1, 2, 2, 3, 3])
+    assert auto_frame_step(frames, tracks) == 10  # track 2 has a gap only: a multiple
+
+
+def _camera():
+    """A perspective camera 6 m up, tilted 35 degrees down, 800 px focal length: the ground -> image
+    homography K [r1 r2 t] and its inverse (image -> ground)."""
+    tilt = np.deg2rad(35.0)
+    k = np.array([[800.0, 0, 640], [0, 800.0, 360], [0, 0, 1]])
+    # camera axes in world coordinates (world: x right, y forward on the ground, z up)
+    right, down = np.array([1.0, 0, 0]), np.array([0, -np.sin(tilt), -np.cos(tilt)])
+    forward = np.cross(right, down)
+    r = np.vstack([right, down, forward])
+    centre = np.array([0.0, 0.0, 6.0])
+    t = -r @ centre
+    ground_to_image = k @ np.c_[r[:, 0], r[:, 1], t]
+    return np.linalg.inv(ground_to_image), ground_to_image
+
+
+def test_homography_turns_pixels_into_ground_metres(tmp_path, zara1, capsys):
+    """MOT boxes from a perspective camera: with --homography the stream sees the walkers' true ground
+    paths (metres), so the predictions are the model's on those paths."""
+    image_to_ground, ground_to_image = _camera()
+    h_file = tmp_path / "H.txt"
+    h_file.write_text("# image -> ground\n" + "\n".join(", ".join(f"{v:.12g}" for v in row) for row in image_to_ground))
+    paths = {1: lambda k: (-2.0 + 0.5 * k, 8.0 + 0.1 * k), 2: lambda k: (3.0, 20.0 - 0.45 * k)}
+    lines = []
+    for k in range(12):
+        for tid, at in paths.items():
+            g = ground_to_image @ np.array([*at(k), 1.0])
+            u, v = g[:2] / g[2]
+            lines.append(f"{k + 1},{tid},{u - 10:.6f},{v - 40:.6f},20,40,1,-1,-1,-1\n")  # bottom centre = (u, v)
+    src = tmp_path / "mot.txt"
+    src.write_text("".join(lines))
+    out = tmp_path / "p.csv"
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out), "--fps-in", "2.5",
+                 "--homography", str(h_file)]) == 0
+    capsys.readouterr()
+    blocks = _blocks(_read_csv(out))
+    (t, f), got = min(blocks.items())
+    assert f == 8 and sorted(got) == [1, 2]
+    windows = np.array([[paths[tid](k) for k in range(8)] for tid in (1, 2)], np.float32)
+    want = zara1.predict(windows)
+    for i, tid in enumerate((1, 2)):
+        np.testing.assert_allclose(got[tid][1], want[i], atol=2e-3)
+    # a box beyond the horizon: a DataError at its line
+    src.write_text("".join(lines) + "13,1,600,-900,20,40,1,-1,-1,-1\n")
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out), "--fps-in", "2.5",
+                 "--homography", str(h_file)]) == 2
+    assert f"mot.txt:{len(lines) + 1}: image point" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out), "--homography",
+              str(h_file), "--scale", "0.1"])
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("content", [b"0 1 1.0 2.0\n10 1 1.5 \xe9\n", b"1,3,10,20,4,8\n2,3,1\xff,20,4,8\n"])
+def test_non_utf8_bytes_are_a_clear_error(tmp_path, capsys, content):
+    src = tmp_path / "bytes.txt"
+    src.write_bytes(content)
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pishgu-edge predict: error:") and "bytes.txt:2: byte 0x" in err and "Traceback" not in err
+
+
+def test_max_speed_option_and_restart_note(tmp_path, capsys):
+    text, _ = _mot_lines(boxes={1: (100.0, 100.0, 60.0, 0.0, 40, 90), 2: (900.0, 300.0, -50.0, 5.0, 40, 90)})
+    src = tmp_path / "mot.txt"
+    src.write_text(text)
+    out = tmp_path / "p.csv"
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out), "--max-speed",
+                 "inf"]) == 0
+    assert "wrote 72 rows" in capsys.readouterr().out
+    # a one-off jump of one of three tracks: restarted, noted, the others predicted
+    tracks = _sgan_tracks()
+    tracks[2] = (tracks[2][0], tracks[2][1] + np.where(tracks[2][0][:, None] >= 12, 800.0, 0.0))
+    src = _write_sgan(tmp_path / "jump.txt", tracks)
+    assert main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out)]) == 0
+    assert "note: 1 track restart(s)" in capsys.readouterr().out
+    blocks = _blocks(_read_csv(out))
+    assert all(1 in v for (t, f), v in blocks.items() if f >= 70)
+    for bad in ("0", "-3", "nan", "fast"):
+        with pytest.raises(SystemExit):
+            main(["predict", "--model", "zara1-paper", "--input", str(src), "--out", str(out), "--max-speed", bad])
+        assert "--max-speed: expected a positive number or 'inf'" in capsys.readouterr().err

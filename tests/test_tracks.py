@@ -615,3 +615,180 @@ def test_streaming_equals_batch_with_real_model():
     rows = [int(tid[1:]) for tid in res.ids]
     windows = paths[rows, -spec.t_in:].astype(np.float32)
     np.testing.assert_allclose(res.positions, model.predict(windows), rtol=1e-6, atol=1e-5)
+
+
+# ------------------------------------------------------------------ the per-track speed gate (issue 10, defect 1)
+def _walkers(frame, jump_at=None, n=2):
+    """n pedestrians at 30 FPS, 1.2 m/s; from frame `jump_at` on, track 'a' is reported 1 km away
+    (a tracker's id switch)."""
+    t = frame / 30.0
+    out = {"a": (1.2 * t, 0.0), "b": (5.0, 1.2 * t), "c": (2.0 - 1.2 * t, 3.0)}
+    out = {k: out[k] for k in "abc"[:n]}
+    if jump_at is not None and frame >= jump_at:
+        out["a"] = (1000.0 + 1.2 * t, 0.0)
+    return out
+
+
+def test_one_jumping_track_restarts_alone_the_other_is_predicted_with_the_real_model():
+    """Two tracks at 30 FPS, 'a' jumps 1 km: 'b' keeps its predictions at every model step, 'a' is
+    restarted (named in the result, counted) and predicted again from its new place once its window
+    is full. Before: every update raised ModelError from then on."""
+    from pishgu_edge import Predictor
+
+    stream = Predictor("zara1").stream()
+    assert stream.max_speed == 15.0  # the model's kind: pedestrians
+    jump, restarted_at = 150, []
+    for frame in range(30 * 12):
+        result = stream.update(frame / 30.0, _walkers(frame, jump))
+        if result.restarted:
+            restarted_at.append((frame, result.restarted))
+        if frame >= 100 and abs(frame / 30.0 * 2.5 - round(frame / 30.0 * 2.5)) < 1e-6:
+            assert "b" in result  # every model step: one bad track never blanks the frame
+    # frame 150 lies between grid points (every 12 frames): the gate acts at the next one, frame 156
+    assert restarted_at == [(156, ("a",))] and stream.speed_restarts == 1
+    assert "a" in result and result["a"][0][0] > 990  # predicted from where it is now, not from a mix
+    assert abs(float(result["b"][-1][1]) - 1.2 * (result.times[-1])) < 2.0
+
+
+def test_a_jump_among_three_never_enters_a_window():
+    """With 3 tracks the jump used to be interpolated as motion; now every window the model sees
+    moves at a plausible speed."""
+    seen = []
+
+    def fn(windows):
+        seen.append(np.abs(np.diff(windows, axis=1)).max())
+        return stand_in(windows)
+
+    s = make(fn, max_speed=15.0)
+    for frame in range(30 * 10):
+        r = s.update(frame / 30.0, _walkers(frame, 100, n=3))
+    assert max(seen) <= 15.0 / FPS + 1e-4 and s.speed_restarts == 1
+    assert set(r.ids) == {"a", "b", "c"} and r["a"][0][0] > 990
+
+
+def test_gate_ignores_high_rate_jitter_and_is_off_by_default():
+    rng = np.random.default_rng(0)
+    gated, plain = make(max_speed=15.0), make()
+    for frame in range(30 * 8):
+        t = frame / 30.0
+        det = {i: (1.4 * t + rng.normal(0, 0.3), i * 3.0 + rng.normal(0, 0.3)) for i in range(4)}
+        gated.update(t, det)
+        plain.update(t, _walkers(frame, 60))
+    assert gated.speed_restarts == 0 and plain.speed_restarts == 0 and plain.max_speed is None
+
+
+def test_most_tracks_too_fast_is_a_units_error():
+    """Pixels (or centimetres) into a metres model: not a glitch of one track but of all of them."""
+    s = make(max_speed=15.0)
+    with pytest.raises(ModelError, match=r"3 of the 3 tracks.*median speed.*wrong units"):
+        for k in range(10):
+            s.update(k / FPS, {i: (100.0 * k, 40.0 * i) for i in range(3)})
+    assert s.speed_restarts == 6  # restarted once quietly, then again: accepted, not rejected
+    assert k == 2
+
+
+def test_two_tracks_swapping_ids_once_are_restarted_without_an_error():
+    s = make(max_speed=15.0, min_history=1)
+    for k in range(12):
+        a, b = (0.5 * k, 0.0), (300.0, 0.5 * k)
+        r = s.update(k / FPS, {"a": b, "b": a} if k >= 6 else {"a": a, "b": b})  # the tracker swaps them at k = 6
+        assert set(r.ids) == {"a", "b"}
+        assert r.restarted == (("a", "b") if k == 6 else ())
+    assert s.speed_restarts == 2
+
+
+def test_gate_also_catches_a_jump_across_several_grid_steps():
+    s = make(max_speed=15.0, max_gap=2.0, min_history=1)
+    for k in range(4):
+        s.update(k / FPS, {"a": (k * 0.5, 0.0)})
+    r = s.update(7 / FPS, {"a": (500.0, 0.0)})  # three missed steps, then 500 m away
+    assert r.restarted == ("a",) and s.history("a")[1].tolist() == [[500.0, 0.0]]
+    s2 = make(max_speed=15.0, max_gap=2.0, min_history=1)
+    for k in range(4):
+        s2.update(k / FPS, {"a": (k * 0.5, 0.0)})
+    assert s2.update(7 / FPS, {"a": (3.5, 0.0)}).restarted == ()  # bridged: 1.25 m per step
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), "15", True])
+def test_max_speed_and_retime_validation(bad):
+    with pytest.raises(InputError, match="max_speed"):
+        make(max_speed=bad)
+    with pytest.raises(InputError, match="retime"):
+        make(retime="yes")
+
+
+# ------------------------------------------------------------------ fresh results at the camera's rate
+def _line(t, i):
+    return (1.0 + 1.1 * t + 0.1 * np.sin(t), 2.0 * i - 0.7 * t)
+
+
+def test_retimed_results_at_grid_points_equal_the_plain_ones_and_slide_between():
+    plain, fresh = make(), make(retime=True)
+    for frame in range(30 * 6):
+        t = frame / 30.0
+        det = {i: _line(t, i) for i in range(3)}
+        a, b = plain.update(t, det), fresh.update(t, det)
+        assert b.time == t and np.allclose(b.times, t + np.arange(1, T_OUT + 1) / FPS)
+        if not len(a):
+            continue
+        assert sorted(b.ids) == sorted(a.ids) and not b.coasting.any()
+        age = t - a.time
+        np.testing.assert_allclose(b.age, age, atol=1e-9)
+        for tid in a.ids:
+            # the plain path with the window's last sample in front, sampled at t + j / fps
+            path = np.vstack([plain.history(tid)[1][-1], a[tid]]).astype(np.float64)
+            grid = a.time + np.arange(T_OUT + 1) / FPS
+            q = (b.times - a.time) * FPS
+            i = np.minimum(np.floor(q).astype(int), T_OUT - 1)
+            want = path[i] + (q - i)[:, None] * (path[i + 1] - path[i])
+            np.testing.assert_allclose(b[tid], want, atol=1e-4)
+            if age < 1e-9:
+                np.testing.assert_allclose(b[tid], a[tid], atol=1e-5)
+            assert grid[0] == a.time
+
+
+def test_occluded_track_coasts_for_max_gap_then_leaves():
+    fn = Counting()
+    s = make(fn, retime=True, max_gap=1.0, timeout=5.0)
+    last_seen = None
+    for frame in range(30 * 8):
+        t = frame / 30.0
+        det = {i: _line(t, i) for i in range(2)}
+        if t >= 5.0:
+            del det[1]
+        else:
+            last_seen = t
+        r = s.update(t, det)
+        if t < 5.0 and len(r) == 2:
+            before = r
+        if 5.0 <= t:
+            coasting = dict(zip(r.ids, r.coasting.tolist()))
+            if math.floor(t * FPS + 1e-9) == math.floor(last_seen * FPS):  # still in the model frame at 4.8 s
+                assert coasting == {0: False, 1: False}
+            elif t - last_seen <= 1.0 - 1e-9:
+                assert coasting == {0: False, 1: True}
+                assert r.age[r.ids.index(1)] > r.age[r.ids.index(0)] - 1e-12
+            elif t - last_seen > 1.0 + 1e-6:
+                assert coasting == {0: False}
+    assert before.coasting.tolist() == [False, False]
+    assert fn.calls <= 8 * FPS + 3  # still about one model call per model step
+
+
+def test_restarted_track_does_not_coast_on_its_old_prediction():
+    s = make(retime=True, max_speed=15.0, max_gap=1.0)
+    for frame in range(30 * 5):
+        s.update(frame / 30.0, _walkers(frame, n=3))
+    r = s.update(5.2, {**_walkers(156, n=3), "a": (900.0, 0.0)})  # on the next grid point
+    assert r.restarted == ("a",) and "a" not in r and {"b", "c"} <= set(r)
+
+
+def test_rejected_updates_leave_a_retiming_gated_stream_unchanged():
+    s = make(retime=True, max_speed=15.0, min_history=2)
+    for k in range(30):
+        s.update(k / 30.0, {"a": (k / 30.0, 0.0), "b": (0.0, k / 30.0)})
+    before = s.snapshot()
+    with pytest.raises(InputError):
+        s.update(31 / 30.0, {"a": (np.nan, 0.0), "b": (500.0, 0.0)})
+    with pytest.raises(InputError):
+        s.update(0.5, {"a": (900.0, 0.0)})
+    assert s.snapshot() == before

@@ -1,4 +1,4 @@
-"""Training: batching, augmentation, the fast training forward, train -> export -> score, resume, seeds.
+"""Training: batching, augmentation, options and flags, train -> export -> score, resume, seeds.
 
 Small and quick (a few seconds each): synthetic scenes need nothing outside the repository; the
 ETH/UCY variant uses a few scenes of ../shared and skips cleanly when it is absent.
@@ -11,17 +11,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
+torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from export import train  # noqa: E402
 from export.data import Augment, SceneBatcher, full_batch  # noqa: E402
-from export.model import Pishgu, PishguConfig  # noqa: E402
+from export.model import PishguConfig  # noqa: E402
 from pishgu_edge.card import ModelSpec  # noqa: E402
 from pishgu_edge.datasets import Windows  # noqa: E402
 from pishgu_edge.domains import get_domain  # noqa: E402
+from pishgu_edge.evaluate import score  # noqa: E402
+from pishgu_edge.predictor import Predictor  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth_ucy"
 DOM = get_domain("zara1")  # 8 -> 12 at 2.5 Hz, metres
@@ -88,25 +90,6 @@ def test_augment_moves_whole_scenes_rigidly():
     assert s.obs.shape == b.obs.shape and not torch.allclose(s.fut, b.fut)
 
 
-@pytest.mark.parametrize("cfg", [PishguConfig.edge(), PishguConfig.paper(), PishguConfig.edge(15, 25),
-                                 replace(PishguConfig.edge(15, 25), interaction=32, interaction_range=3.0)])
-def test_fast_forward_matches_module(cfg):
-    torch.manual_seed(0)
-    w = synthetic(10, 2, cfg.t_in, cfg.t_out)
-    b = full_batch(w)
-    m1, m2 = Pishgu(cfg), Pishgu(cfg)
-    m2.load_state_dict(m1.state_dict())
-    p1 = m1(b.obs, b.frame_index, b.n_frames)
-    p2 = train.fast_forward(m2, b.obs, b.frame_index, b.n_frames)
-    assert torch.allclose(p1, p2, rtol=1e-5, atol=1e-5)
-    p1.square().mean().backward()
-    p2.square().mean().backward()
-    for (name, a), bb in zip(m1.named_parameters(), m2.parameters()):
-        assert torch.allclose(a.grad, bb.grad, rtol=1e-3, atol=1e-5 * (1 + a.grad.abs().max())), name
-    for a, bb in zip(m1.buffers(), m2.buffers()):
-        assert torch.allclose(a.double(), bb.double(), atol=1e-6)
-
-
 def test_losses():
     p, t = torch.zeros(3, 4, 2), torch.ones(3, 4, 2)
     assert math.isclose(float(train.loss_fn(p, t, "l2")), math.sqrt(2), rel_tol=1e-6)
@@ -143,7 +126,7 @@ def test_fit_learns_exports_and_scores(trained, synth_sets, tmp_path):
     assert card.metrics["best_epoch"] == trained.best_epoch
     assert set(card.metrics) >= {"val", "test", "cv_val", "cv_test"}
     # The file's val score equals the torch model's (eval mode, one call per scene vs batched).
-    torch_val = train.scores(train.predict_torch(trained.model, synth_sets["val"]), synth_sets["val"], DOM)
+    torch_val = score(train.predict_torch(trained.model, synth_sets["val"]), synth_sets["val"], DOM)
     assert card.metrics["val"]["ade"] == pytest.approx(torch_val["ade"], rel=1e-4)
     assert card.metrics["val"]["ade"] == pytest.approx(trained.best_val["ade"], rel=1e-4)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
@@ -207,14 +190,50 @@ def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
     assert ModelSpec.from_metadata(meta2).metrics["test"] == card.metrics["test"]
 
 
-def test_interaction_options_reach_the_model_and_the_command():
-    o = train.TrainOptions(interaction=16, interaction_range=5.0)
+def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
+    o = train.TrainOptions(model=PishguConfig.edge(interaction=16, interaction_range=5.0))
     cfg = o.model_config(15, 25)
-    assert cfg.interaction == 16 and cfg.interaction_range == 5.0
+    assert (cfg.t_in, cfg.t_out, cfg.interaction, cfg.interaction_range) == (15, 25, 16, 5.0)
     with pytest.raises(ValueError):
-        replace(o, frame="last").check()
+        replace(o.model, frame="last")  # the model's own check: interaction needs the heading frame
+    with pytest.raises(ValueError):
+        train.TrainOptions(loss="nope")
     parser = argparse.ArgumentParser()
     train.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["train", "--domain", "us101", "--interaction", "16", "--interaction-range", "5"])
-    assert train.options_from_args(args).interaction == 16
-    assert "--interaction 16 --interaction-range 5.0" in train.command_of(args)
+    args = parser.parse_args(["train", "--domain", "us101", "--interaction", "16", "--interaction-range", "5",
+                              "--cv-residual", "false", "--lr", "0.01"])
+    o = train.options_from_args(args)
+    assert (o.model.interaction, o.model.interaction_range, o.model.cv_residual, o.lr) == (16, 5.0, False, 0.01)
+    assert (o.epochs, o.batch_scenes) == (100, 8)  # the domain's defaults where no flag is given
+    command = train.command_of(args)
+    assert "--interaction 16 --interaction-range 5.0" in command and "--cv-residual False" in command
+    # Every field has a flag, and the canonical command reproduces the same options.
+    flags = {a.dest for a in parser._subparsers._group_actions[0].choices["train"]._actions}
+    expected = {f.name for f in train.fields(train.TrainOptions)} - {"model"}
+    expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out", "residual_scale"}
+    assert expected | {"shrink"} <= flags  # residual_scale is set at export (--shrink), not trained with
+    again = parser.parse_args(command.split()[3:])
+    assert train.options_from_args(again) == replace(o, threads=1)
+
+
+@pytest.mark.skipif(not (SHARED.parent / "extra" / "pedestrian" / "dut").is_dir(), reason="../shared extra data absent")
+def test_leave_one_data_set_out_keeps_the_held_out_set_unseen():
+    dom, sets, desc = train.load_data("pedestrian", "dut", SHARED.parent, max_scenes=None)
+    assert dom.name == "pedestrian" and "held-out data set extra/pedestrian/dut" in desc
+    sources = {part: {Path(s).parent.name if "extra" in s else "eth_ucy" for s in w.scene_source}
+               for part, w in sets.items()}
+    assert sources["test"] == {"dut"} and "dut" not in sources["train"] and sources["val"] == {"eth_ucy"}
+    assert {"wildtrack", "edinburgh", "citr", "eth_ucy"} <= sources["train"]
+    train_files = {Path(s).name for s in sets["train"].scene_source if "eth_ucy" in s}
+    assert train_files and all(name.endswith("_train.txt") for name in train_files)
+
+
+def test_a_local_model_exports_with_its_graph_facts_in_the_card(synth_sets, tmp_path):
+    local = replace(OPTS, epochs=1, model=PishguConfig.edge(interaction=8, neighbour_radius=4.0, max_neighbours=5))
+    fitted = train.fit(local, synth_sets["train"], synth_sets["val"], DOM, tmp_path / "run", progress=False)
+    spec = ModelSpec(name="local", domain=DOM.name, t_in=8, t_out=12, fps=DOM.fps, units="m", coordinates="test",
+                     source="test", licence="Apache-2.0", parameters=0, variant="edge")
+    spec = train.export_model(fitted.model, spec, tmp_path / "local.onnx", synth_sets, DOM)
+    card = Predictor(tmp_path / "local.onnx").spec  # loads only if the card says what the graph needs
+    assert (card.neighbour_radius, card.max_neighbours, card.translation_invariant) == (4.0, 5, True)
+    assert card.metrics["val"]["ade"] == pytest.approx(spec.metrics["val"]["ade"])

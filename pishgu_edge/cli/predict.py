@@ -14,16 +14,26 @@ Input formats
 ``sgan``
     Social-GAN text (ETH/UCY): ``frame id x y``, whitespace separated.
 ``auto`` (default)
-    Picked from the first non-blank line (commas and >= 6 fields: mot; 4 fields: sgan).
+    Picked from the first non-blank line by :func:`pishgu_edge.datasets.detect_kind`, the sniffer
+    ``eval`` uses too (>= 6 comma-separated numbers: mot; 4 numbers: sgan).
 
 Time
 ----
 A row's timestamp is ``frame / (frame_step * fps_in)`` seconds: frame ids advance by
 ``frame_step`` per input frame, input frames come at ``fps_in`` per second.
 Defaults: mot ``--fps-in 30 --frame-step 1`` (video frame numbers); sgan ``--fps-in 2.5
---frame-step auto`` (the most common difference between consecutive distinct frame ids: 10 in
-the ETH/UCY release, whose frame ids step by 10 at 2.5 FPS). ``--start`` / ``--stop`` keep the
-rows with ``start <= timestamp <= stop``.
+--frame-step auto``: each track's own step is the smallest difference between its consecutive
+frame ids, the file's step the most common of those (10 in the ETH/UCY release, whose frame ids
+step by 10 at 2.5 FPS; 2 for PETS-style files whose tracks step by 2 from odd and even frames);
+a track with a frame difference that is no multiple of it is an error (the tracks disagree: give
+``--frame-step``). ``--start`` / ``--stop`` keep the rows with ``start <= timestamp <= stop``.
+
+Coordinates
+-----------
+``--scale S`` multiplies the input by S (metres per pixel of a camera looking straight down);
+predictions are written back in the input's units. ``--homography H.txt`` maps image pixels to
+the ground plane with a 3x3 homography (:class:`pishgu_edge.geometry.Homography`; a perspective
+camera): tracks are streamed, and predictions written, in ground coordinates (the model's units).
 
 Output
 ------
@@ -51,14 +61,17 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
-from .cli import positive_float, positive_int
-from .datasets import TrackRows, read_mot, read_sgan
-from .errors import DataError, InputError, PishguError
+from ..datasets import KIND_NAMES, TRACK_KINDS, TrackRows, detect_kind, read_mot, read_sgan
+from ..errors import DataError, InputError, PishguError
+from ..geometry import Homography
+from ..predictor import Predictor
+from .args import add_max_speed, add_threads, positive_float, positive_int
+from .plots import pyplot
 
-__all__ = ["FORMATS", "detect_format", "read_tracks", "auto_frame_step", "TimeMap", "Emission",
+__all__ = ["FORMATS", "read_tracks", "auto_frame_step", "TimeMap", "Emission",
            "stream_predictions", "write_csv", "plot_predictions", "add_cli", "run"]
 
-FORMATS = ("auto", "mot", "sgan")
+FORMATS = ("auto",) + TRACK_KINDS
 #: per format: (fps_in, frame_step) defaults; "auto" frame step = most common id difference
 FORMAT_DEFAULTS: Dict[str, Tuple[float, Union[int, str]]] = {"mot": (30.0, 1), "sgan": (2.5, "auto")}
 CSV_HEADER = ("time", "frame", "track_id", "step", "t_pred", "x", "y", "observed")
@@ -67,58 +80,53 @@ CSV_HEADER = ("time", "frame", "track_id", "step", "t_pred", "x", "y", "observed
 # --------------------------------------------------------------------------------------------
 # Input
 # --------------------------------------------------------------------------------------------
-def detect_format(path: Union[str, Path]) -> str:
-    """'mot' or 'sgan' from the first non-blank line of ``path``; DataError otherwise."""
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: no such file (expected MOTChallenge tracker output or Social-GAN text)")
-    try:
-        with open(p, "r", encoding="utf-8", errors="replace") as fh:
-            first = next((t.strip() for t in fh if t.strip()), "")
-    except OSError as e:
-        raise DataError(f"{p}: cannot open: {e.strerror or e}") from None
-    if not first:
-        raise DataError(f"{p}: empty file; expected MOTChallenge tracker output or Social-GAN text")
-
-    def numeric(fields: Sequence[str]) -> bool:
-        try:
-            for f in fields:
-                float(f)
-        except ValueError:
-            return False
-        return True
-
-    commas = [f.strip() for f in first.split(",")]
-    if len(commas) >= 6 and numeric(commas[:6]):
-        return "mot"
-    ws = first.split()
-    if "," not in first and len(ws) == 4 and numeric(ws):
-        return "sgan"
-    raise DataError(f"{p}:1: unknown format; expected MOTChallenge 'frame, id, left, top, width, height, ...' "
-                    f"or Social-GAN 'frame id x y', got {first[:80]!r} (or pass --format)")
-
-
 def read_tracks(path: Union[str, Path], fmt: str = "auto", anchor: str = "bottom") -> Tuple[TrackRows, str]:
     """Read ``path`` as ``fmt`` ('auto', 'mot' or 'sgan'); returns (rows, the format used)."""
     if fmt not in FORMATS:
         raise DataError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "auto":
-        fmt = detect_format(path)
+        fmt = detect_kind(path, TRACK_KINDS)
     rows = read_mot(path, anchor=anchor) if fmt == "mot" else read_sgan(path)
     if len(rows) == 0:
-        what = "MOTChallenge tracker output" if fmt == "mot" else "Social-GAN text"
-        raise DataError(f"{path}: no rows; expected {what}")
+        raise DataError(f"{path}: no rows; expected {KIND_NAMES[fmt]}")
     return rows, fmt
 
 
-def auto_frame_step(frames: np.ndarray) -> int:
-    """The most common difference between consecutive distinct frame ids (the smallest on a tie);
-    1 for a single frame."""
-    uniq = np.unique(np.asarray(frames, dtype=np.int64))
+def _most_common(values: np.ndarray) -> int:
+    v, counts = np.unique(values, return_counts=True)
+    return int(v[np.argmax(counts)])  # argmax takes the first maximum: the smallest value
+
+
+def auto_frame_step(frames: np.ndarray, tracks: Optional[np.ndarray] = None, source: str = "") -> int:
+    """The frame-id step of one input frame.
+
+    With ``tracks`` (one id per row): from each track's own frame differences. A track's step is the
+    smallest difference between its consecutive frame ids; the result is the most common track step
+    (the smallest on a tie); DataError (naming ``source``) when some track's frames differ by no
+    multiple of it: the tracks disagree. Without tracks, or when no track has two rows: the most
+    common difference between consecutive distinct frame ids (1 for a single frame).
+    """
+    frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+    if tracks is not None:
+        tracks = np.asarray(tracks, dtype=np.int64).reshape(-1)
+        order = np.lexsort((frames, tracks))
+        f, t = frames[order], tracks[order]
+        within = (t[1:] == t[:-1]) & (f[1:] != f[:-1])
+        d, tid, before = (f[1:] - f[:-1])[within], t[1:][within], f[:-1][within]
+        if d.size:
+            starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
+            step = _most_common(np.minimum.reduceat(d, starts))
+            odd = np.flatnonzero(d % step)
+            if odd.size:
+                i = int(odd[0])
+                raise DataError(f"{source}: --frame-step auto: track {int(tid[i])} steps by {int(d[i])} frame ids "
+                                f"(frame {int(before[i])} -> {int(before[i] + d[i])}), no multiple of {step}, the step "
+                                "of most tracks: the tracks disagree on the frame step; give --frame-step")
+            return step
+    uniq = np.unique(frames)
     if uniq.size < 2:
         return 1
-    d, counts = np.unique(np.diff(uniq), return_counts=True)
-    return int(d[np.argmax(counts)])  # argmax takes the first maximum: the smallest difference
+    return _most_common(np.diff(uniq))
 
 
 class TimeMap(NamedTuple):
@@ -142,7 +150,7 @@ def _time_map(fmt: str, rows: TrackRows, fps_in: Optional[float], frame_step: Un
         raise InputError(f"--fps-in must be a positive number (input frames per second), got {fps!r}")
     step: Union[int, str] = d_step if frame_step is None else frame_step
     if step == "auto":
-        step = auto_frame_step(rows.frame)
+        step = auto_frame_step(rows.frame, rows.track, rows.source)
     elif isinstance(step, str):
         try:
             step = int(step)
@@ -151,6 +159,19 @@ def _time_map(fmt: str, rows: TrackRows, fps_in: Optional[float], frame_step: Un
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
         raise InputError(f"--frame-step must be a positive integer or 'auto', got {step!r}")
     return TimeMap(float(fps), int(step))
+
+
+def _to_ground(rows: TrackRows, homography: Homography, where: str) -> TrackRows:
+    """``rows`` with image positions mapped to the ground plane; DataError at the input's file:line for a
+    point the homography cannot map (on or beyond the horizon)."""
+    if not len(rows):
+        return rows
+    problem = homography.first_invalid(rows.xy)
+    if problem is not None:
+        i, why = problem
+        raise DataError(f"{rows.source}:{int(rows.line[i])}: image point {rows.xy[i].tolist()} {why} "
+                        f"(homography {where})")
+    return TrackRows(rows.frame, rows.track, homography.to_ground(rows.xy), rows.line, rows.source)
 
 
 # --------------------------------------------------------------------------------------------
@@ -257,23 +278,12 @@ def write_csv(emissions, out, scale: float = 1.0, keep: Optional[List[Emission]]
 # --------------------------------------------------------------------------------------------
 # Plot
 # --------------------------------------------------------------------------------------------
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise PishguError("--plot needs matplotlib, an optional dependency: pip install matplotlib") from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_predictions(rows: TrackRows, time_map: TimeMap, emissions: Sequence[Emission], out: Union[str, Path],
                      scale: float = 1.0, units: str = "", image_coords: bool = False, title: str = "") -> Path:
     """Draw every track of ``rows`` (solid, one colour per track, a dot at its end) and every
     prediction of ``emissions`` (dashed, from the track's position at the prediction instant) to
     ``out`` (PNG). ``image_coords`` flips the y axis (pixels, y down)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.0, 6.0))
     cmap = plt.get_cmap("tab10")
     t_all = time_map.seconds(rows.frame)
@@ -351,13 +361,19 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--fps-in", type=positive_float, default=None,
                    help="input frames per second (default: mot 30, sgan 2.5)")
     p.add_argument("--frame-step", type=_frame_step, default=None,
-                   help="frame-id increment per input frame, or 'auto' (most common difference between "
-                        "consecutive frame ids) (default: mot 1, sgan auto = 10 for ETH/UCY)")
+                   help="frame-id increment per input frame, or 'auto' (from each track's own frame differences; "
+                        "an error when the tracks disagree) (default: mot 1, sgan auto = 10 for ETH/UCY)")
     p.add_argument("--anchor", choices=("bottom", "center"), default="bottom",
                    help="MOT box point tracked: bottom centre (ground contact, default) or centre")
-    p.add_argument("--scale", type=positive_float, default=1.0,
-                   help="multiply input coordinates by this to get the model's units (e.g. metres per pixel); "
-                        "predictions are written back in the input's units (default 1)")
+    coords = p.add_mutually_exclusive_group()
+    coords.add_argument("--scale", type=positive_float, default=1.0,
+                        help="multiply input coordinates by this to get the model's units (e.g. metres per pixel "
+                             "of a camera looking straight down); predictions are written back in the input's "
+                             "units (default 1)")
+    coords.add_argument("--homography", metavar="H.txt",
+                        help="3x3 homography (three rows of three numbers) mapping image pixels to the ground "
+                             "plane in the model's units, for perspective cameras; predictions are written in "
+                             "ground coordinates")
     p.add_argument("--start", type=float, default=None, metavar="SECONDS",
                    help="ignore rows before this timestamp")
     p.add_argument("--stop", type=float, default=None, metavar="SECONDS",
@@ -376,25 +392,26 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-gap", type=positive_float, default=None, metavar="SECONDS",
                    help="longest gap in a track that is interpolated; longer restarts it (default 3 model steps)")
     p.add_argument("--plot", metavar="OUT.png", help="draw tracks and predictions (needs matplotlib)")
-    p.add_argument("--threads", type=positive_int, default=1, metavar="N",
-                   help="onnxruntime intra-op threads (default 1)")
+    add_max_speed(p)
+    add_threads(p)
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """``pishgu-edge predict``; raises PishguError on bad input (the CLI prints it, exit 2)."""
-    from .predictor import Predictor  # lazy: onnxruntime only when predicting
-
     if args.plot:
-        _pyplot()  # fail before the work
+        pyplot()  # fail before the work
     for name in ("start", "stop"):
         v = getattr(args, name)
         if v is not None and not math.isfinite(v):
             raise InputError(f"--{name} must be a finite number of seconds, got {v!r}")
     if args.start is not None and args.stop is not None and args.start > args.stop:
         raise InputError(f"--start {args.start:g} is after --stop {args.stop:g}")
+    homography = None if args.homography is None else Homography.from_file(args.homography)
     rows, fmt = read_tracks(args.input, args.format, args.anchor)
+    if homography is not None:
+        rows = _to_ground(rows, homography, args.homography)
     time_map = _time_map(fmt, rows, args.fps_in, args.frame_step)
     t = time_map.seconds(rows.frame)
     if args.start is not None or args.stop is not None:
@@ -405,7 +422,8 @@ def run(args: argparse.Namespace) -> int:
             raise DataError(f"{args.input}: no rows between --start {args.start} and --stop {args.stop} s "
                             f"(the file spans {t.min():.6g} .. {t.max():.6g} s with {time_map.describe()})")
         rows = TrackRows(rows.frame[m], rows.track[m], rows.xy[m], rows.line[m], rows.source)
-    predictor = Predictor(args.model, threads=args.threads)
+    predictor = Predictor(args.model, threads=args.threads,
+                          **({} if args.max_speed is None else {"max_speed": args.max_speed}))
     spec = predictor.spec
     if args.min_history is not None and args.min_history > spec.t_in:
         raise InputError(f"--min-history {args.min_history} exceeds the model's T_in = {spec.t_in}")
@@ -438,10 +456,14 @@ def run(args: argparse.Namespace) -> int:
     if n_em == 0:
         print(f"note: no track had {options.get('min_history', spec.t_in)} samples at {spec.fps:g} Hz; "
               "nothing predicted (try --min-history or check --fps-in / --frame-step)", file=log)
+    if stream.speed_restarts:
+        print(f"note: {stream.speed_restarts} track restart(s): a detection implied more than "
+              f"{stream.max_speed:g} {spec.units}/s (an id switch or a jump; --max-speed sets the bound)", file=log)
     if args.plot:
-        units = spec.units if args.scale == 1.0 else ("px" if fmt == "mot" else "")
+        image = fmt == "mot" and homography is None
+        units = spec.units if args.scale == 1.0 else ("px" if image else "")
         out = plot_predictions(rows, time_map, keep or [], args.plot, scale=args.scale, units=units,
-                               image_coords=(fmt == "mot"),
+                               image_coords=image,
                                title=f"{spec.name} on {Path(args.input).name}, "
                                      f"{t_lo:.6g}-{t_hi:.6g} s, {n_tracks} tracks")
         print(f"plot written to {out}", file=log)

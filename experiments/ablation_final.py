@@ -1,12 +1,12 @@
-"""Re-measure the shipped models (pishgu_edge/models/{split}.onnx, us101.onnx) through
-onnxruntime, one call per scene, against constant velocity and the paper; prints markdown."""
+"""Re-measure the shipped models (pishgu_edge/models/{split}.onnx, us101.onnx) through the
+public Predictor, one call per scene, against constant velocity and the paper; prints markdown."""
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from export.train import onnx_predict_fn  # noqa: E402
+from pishgu_edge import Predictor  # noqa: E402
 from pishgu_edge.datasets import sgan_windows, us101_windows  # noqa: E402
 from pishgu_edge.domains import get_domain  # noqa: E402
 from pishgu_edge.evaluate import cv_predict_fn, evaluate  # noqa: E402
@@ -23,7 +23,7 @@ def main() -> int:
     tot = [0.0] * 6
     for s, (pa, pf) in PAPER.items():
         w = sgan_windows(DATA / "eth_ucy" / s / "test")
-        m = evaluate(onnx_predict_fn(MODELS / f"{s}.onnx"), w, s)
+        m = evaluate(Predictor(MODELS / f"{s}.onnx").predict, w, s)
         c = evaluate(cv_predict_fn(12), w, s)
         for i, v in enumerate((m["ade"], m["fde"], c["ade"], c["fde"], pa, pf)):
             tot[i] += v / 5
@@ -33,7 +33,7 @@ def main() -> int:
           f"| {100 * (tot[0] / tot[2] - 1):+.1f} % |")
     dom = get_domain("us101")
     w = us101_windows(DATA / "ngsim_us101_commonroad" / "us101_scenarios.csv", split="test")
-    m = evaluate(onnx_predict_fn(MODELS / "us101.onnx"), w, dom)
+    m = evaluate(Predictor(MODELS / "us101.onnx").predict, w, dom)
     c = evaluate(cv_predict_fn(25), w, dom)
     print()
     print("| US-101 test | ADE | FDE | " + " | ".join(f"RMSE {s:g} s" for s in m["rmse_seconds"]) + " |")

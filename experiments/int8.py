@@ -1,6 +1,6 @@
 """An int8 variant of a bundled fp32 model: speed (interleaved with fp32) and accuracy change.
 
-    python benchmarks/int8.py [--models eth-paper hotel-paper ...] [--out DIR] [--mode dynamic|static]
+    python experiments/int8.py [--models eth-paper hotel-paper ...] [--out DIR] [--mode dynamic|static]
 
 Each Gemm with a constant weight is rewritten as MatMul + Add (onnxruntime's quantizer handles
 MatMul), then quantized with ``onnxruntime.quantization``:
@@ -22,7 +22,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -99,28 +98,12 @@ def quantize(src: Path, dst: Path, mode: str, min_k: int, min_n: int = 64, calib
     return nodes
 
 
-def _interleaved(fns, frames, rounds=9, calls=20):
-    res = {k: [] for k in fns}
-    for fn in fns.values():
-        for frame in frames[:5]:
-            fn(frame)
-    for r in range(rounds):
-        for k, fn in fns.items():
-            times = []
-            for i in range(calls):
-                frame = frames[(r * calls + i) % len(frames)]
-                t0 = time.perf_counter()
-                fn(frame)
-                times.append(time.perf_counter() - t0)
-            res[k].append(np.median(times))
-    return {k: float(np.median(v)) * 1e3 for k, v in res.items()}
-
-
 def main(argv=None) -> int:
     from pishgu_edge import Predictor
-    from pishgu_edge.bench import frame_sizes, synthetic_frames
     from pishgu_edge.datasets import sgan_windows
-    from pishgu_edge.evaluate import evaluate, model_domain
+    from pishgu_edge.domains import model_domain
+    from pishgu_edge.evaluate import evaluate
+    from pishgu_edge.timing import frame_sizes, interleaved, synthetic_frames
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--models", nargs="+",
@@ -144,7 +127,9 @@ def main(argv=None) -> int:
             dst.parent.mkdir(parents=True, exist_ok=True)
             nodes = quantize(fp32.path, dst, args.mode, args.min_k, args.min_n, calibration=frames)
             int8 = Predictor(dst)
-            ms = _interleaved({"fp32": fp32.predict, "int8": int8.predict}, frames)
+            rounds = interleaved({"fp32": fp32.predict, "int8": int8.predict}, rounds=9, calls=20, items=frames,
+                                 warmup=5)
+            ms = {k: float(np.median(t.wall)) * 1e3 for k, t in rounds.items()}
             row = {"model": fp32.spec.name, "quantized_products": len(nodes), "mean_subjects": float(np.mean(sizes)),
                    "fp32_ms": ms["fp32"], "int8_ms": ms["int8"], "speedup": ms["fp32"] / ms["int8"]}
             split = fp32.spec.split or (name.split("-")[0] if name.split("-")[0] in

@@ -1,8 +1,8 @@
 """Held-out-scene validation (exploratory): train on a split's train/ files minus one scene,
 validate on that scene's val/ file. Uses train/ and val/ only, never test/.
 
-    python benchmarks/ablation_heldout.py SPLIT SCENE_PREFIX NAME [TrainOptions overrides as k=v ...]
-e.g. python benchmarks/ablation_heldout.py hotel biwi_eth noise aug_noise=0.02
+    python experiments/ablation_heldout.py SPLIT SCENE_PREFIX NAME [TrainOptions overrides as k=v ...]
+e.g. python experiments/ablation_heldout.py hotel biwi_eth noise aug_noise=0.02
 Writes runs/heldout/<SPLIT>_<SCENE>_<NAME>/heldout.json.
 """
 import json

@@ -2,20 +2,17 @@
 
 Frames
 ------
-By default each frame's subject count is drawn from a Poisson distribution with the domain's mean
-subjects per frame (the paper's Tables 1 and 4, ``Domain.frame_subjects``: NGSIM 158, UCY 8, ETH 3,
-VIRAT 5), clipped to [1, the domain's maximum] (NGSIM 248). ``--subjects N`` fixes the count;
-``--data PATH`` replays the scenes of a data file instead (Social-GAN text or the US-101 CSV).
-
-Synthetic tracks are random walks at plausible speeds in the model's units and frame rate
-(pedestrians about 1.3 m/s, vehicles about 15 m/s along a road, VIRAT about 20 px/s), spread over
-a scene of plausible size, so that `Predictor`'s speed check passes and the numbers the network
-sees look like real ones.
+By default :func:`pishgu_edge.timing.synthetic_frames`: each frame's subject count drawn from a
+Poisson distribution with the domain's mean subjects per frame, clipped to [1, the domain's
+maximum] (NGSIM 158, at most 248), filled with random walks at plausible speeds.
+``--subjects N`` fixes the count; ``--data PATH`` replays the scenes of a data file instead
+(Social-GAN text or the US-101 CSV).
 
 Timing
 ------
-Warm-up frames first, then frames are timed one `predict` call each until ``--frames`` are done
-or ``--seconds`` have passed (whichever first; default 3 s). Reported: frame latency percentiles,
+By :func:`pishgu_edge.timing.time_calls`: warm-up frames first, then frames are timed one
+`predict` call each until ``--frames`` are done or ``--seconds`` have passed (whichever first;
+default 3 s). Reported: frame latency percentiles,
 per-sample latency (total time / total subjects), frames per second, and the raw onnxruntime
 session time of the same frames (what `Predictor`'s checks add is the difference) and the calling
 thread's CPU time per frame (with ``--threads 1``, the frame's cost without the time other processes
@@ -27,17 +24,21 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
+import onnxruntime as ort
 
-from .cli import positive_float, positive_int
-from .domains import DOMAINS, Domain
-from .errors import DataError, InputError, PishguError
+from ..datasets import load_windows
+from ..domains import DOMAINS, Domain, model_domain
+from ..errors import DataError, InputError, PishguError
+from ..predictor import Predictor
+from ..registry import default_model
+from ..timing import cpu_model, frame_sizes, peak_rss_mb, synthetic_frames, time_calls
+from .args import add_threads, positive_float, positive_int
 
-__all__ = ["PAPER_TABLE4", "frame_sizes", "synthetic_frames", "time_frames", "add_cli", "run"]
+__all__ = ["PAPER_TABLE4", "TABLE4_ROW", "data_frames", "time_frames", "add_cli", "run"]
 
 # The paper's Table 4 (Jetson Xavier NX and Nano CPUs, one subject per call): samples per frame,
 # ms per sample and FPS on each board.
@@ -51,58 +52,18 @@ PAPER_TABLE4 = {
     "ActEV_VIRAT": {"samples_per_frame": 5, "xavier_nx_ms_per_sample": 2.83, "xavier_nx_fps": 70.67,
                     "nano_ms_per_sample": 3.40, "nano_fps": 58.82},
 }
-_TABLE4_ROW = {"ngsim": "NGSIM", "us101": "NGSIM", "eth": "ETH", "hotel": "ETH", "univ": "UCY", "zara1": "UCY",
-               "zara2": "UCY", "virat": "ActEV_VIRAT"}
+TABLE4_ROW = {"ngsim": "NGSIM", "us101": "NGSIM", "eth": "ETH", "hotel": "ETH", "univ": "UCY", "zara1": "UCY",
+              "zara2": "UCY", "virat": "ActEV_VIRAT"}
 
-# Typical speed (units per second) and scene size (units) of synthetic subjects.
-_SPEED = {("vehicles", "m"): 15.0, ("pedestrians", "m"): 1.3, ("pedestrians", "px"): 20.0}
-_SCENE = {("vehicles", "m"): 600.0, ("pedestrians", "m"): 20.0, ("pedestrians", "px"): 1000.0}
 POOL = 64  # distinct frames generated and cycled through
 
 
 # --------------------------------------------------------------------------------------------
 # Frames
 # --------------------------------------------------------------------------------------------
-def frame_sizes(domain: Domain, count: int, rng: np.random.Generator, subjects: Optional[int] = None) -> List[int]:
-    """`count` subject counts: fixed `subjects`, else Poisson(mean) clipped to [1, max] of the domain."""
-    if subjects is not None:
-        return [int(subjects)] * count
-    mean, most = domain.frame_subjects
-    if mean < 1:
-        raise PishguError(f"domain {domain.name!r} has no subjects-per-frame statistics; pass --subjects N")
-    return np.clip(rng.poisson(mean, count), 1, max(most, 1)).astype(int).tolist()
-
-
-def synthetic_frames(domain: Domain, sizes: Sequence[int], rng: np.random.Generator) -> List[np.ndarray]:
-    """One float32 (n, t_in, 2) frame per entry of `sizes`: random walks at plausible speeds."""
-    kind = (domain.subjects, domain.units)
-    speed = _SPEED.get(kind, 1.3)
-    scene = _SCENE.get(kind, 20.0)
-    dt = 1.0 / domain.fps
-    frames = []
-    for n in sizes:
-        if domain.subjects == "vehicles":  # along a road (+y), a few lanes wide
-            start = np.stack([rng.uniform(0, 20, n), rng.uniform(0, scene, n)], -1)
-            heading = np.full(n, np.pi / 2) + rng.normal(0, 0.02, n)
-            v0 = np.clip(rng.normal(speed, 0.25 * speed, n), 0.2 * speed, None)
-        else:
-            start = rng.uniform(0, scene, (n, 2))
-            heading = rng.uniform(-np.pi, np.pi, n)
-            v0 = np.clip(rng.normal(speed, 0.3 * speed, n), 0.0, None)
-        velocity = np.stack([np.cos(heading), np.sin(heading)], -1) * v0[:, None]  # (n, 2)
-        # Velocity drifts as a random walk (5% of the speed per step).
-        drift = np.cumsum(rng.normal(0, 0.05 * speed, (n, domain.t_in, 2)), axis=1)
-        steps = (velocity[:, None, :] + drift) * dt
-        steps[:, 0] = 0.0
-        frames.append((start[:, None, :] + np.cumsum(steps, axis=1)).astype(np.float32))
-    return frames
-
-
 def data_frames(path: str, domain: Domain, limit: int = 100_000) -> List[np.ndarray]:
-    """The scenes of a data file (Social-GAN text or folder, US-101 CSV) as frames."""
-    from .datasets import load_windows
-
-    windows = load_windows(path, domain, split="all" if domain.name in ("us101", "ngsim") else "test")
+    """The scenes of a data file (Social-GAN text or folder, US-101 CSV, vehicle CSV or folder) as frames."""
+    windows = load_windows(path, domain, split="all" if domain.name in ("us101", "ngsim", "vehicle") else "test")
     frames = [scene.obs for _, scene in zip(range(limit), windows.scenes())]
     if not frames:
         raise DataError(f"{path}: no scenes with {domain.t_in} + {domain.t_out} steps to replay")
@@ -121,33 +82,19 @@ def time_frames(fn, frames: Sequence[np.ndarray], max_frames: Optional[int], sec
                 warmup: int = 10, progress: bool = False, desc: str = "frames") -> Dict[str, Any]:
     """Call fn(frame) on `frames` (cycled): `warmup` untimed, then timed until `max_frames` calls or
     `seconds` (either may be None, not both). Returns the per-call times (ms) and subject counts."""
-    for i in range(warmup):
-        fn(frames[i % len(frames)])
     bar = None
     if progress:
         try:
-            from tqdm import tqdm
+            from tqdm import tqdm  # optional: a progress bar on long runs
 
             bar = tqdm(total=max_frames, desc=desc, unit="frame", leave=False, file=sys.stderr)
-        except ImportError:  # tqdm is optional
+        except ImportError:
             bar = None
-    times, cpu, sizes = [], [], []
-    clock, cpu_clock = time.perf_counter, time.thread_time
-    deadline = None if seconds is None else clock() + seconds
-    i = 0
-    while (max_frames is None or i < max_frames) and (deadline is None or clock() < deadline or i < 3):
-        frame = frames[i % len(frames)]
-        c0, t0 = cpu_clock(), clock()
-        fn(frame)
-        times.append(clock() - t0)
-        cpu.append(cpu_clock() - c0)
-        sizes.append(frame.shape[0])
-        i += 1
-        if bar is not None:
-            bar.update(1)
+    t = time_calls(fn, frames, max_frames, seconds, warmup, on_call=None if bar is None else bar.update)
     if bar is not None:
         bar.close()
-    return {"ms": np.asarray(times) * 1e3, "cpu_ms": np.asarray(cpu) * 1e3, "subjects": np.asarray(sizes)}
+    sizes = [frames[i % len(frames)].shape[0] for i in range(len(t.wall))]
+    return {"ms": t.wall * 1e3, "cpu_ms": t.cpu * 1e3, "subjects": np.asarray(sizes)}
 
 
 def _summary(result: Dict[str, Any]) -> Dict[str, Any]:
@@ -155,26 +102,6 @@ def _summary(result: Dict[str, Any]) -> Dict[str, Any]:
     total_s = float(ms.sum()) / 1e3
     return {"frame_ms": _percentiles(ms), "per_sample_ms": float(ms.sum() / max(int(subjects.sum()), 1)),
             "fps": float(len(ms) / total_s) if total_s > 0 else float("inf"), "frames": int(len(ms))}
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
-
-
-def peak_rss_mb() -> Optional[float]:
-    try:
-        import resource
-    except ImportError:  # not on Windows
-        return None
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)  # bytes on macOS, KiB elsewhere
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,8 +124,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=positive_float, metavar="S",
                    help="time budget of the timed phase (default 3 s, or none when --frames is given)")
     p.add_argument("--warmup", type=int, default=20, metavar="N", help="untimed frames first (default 20)")
-    p.add_argument("--threads", type=positive_int, default=1, metavar="N",
-                   help="onnxruntime intra-op threads (default 1)")
+    add_threads(p)
     p.add_argument("--per-sample", action="store_true",
                    help="also time the paper's protocol: one subject per call, on the same frames")
     p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic frames (default 0)")
@@ -210,10 +136,6 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
 
 
 def _resolve(args: argparse.Namespace):
-    from .evaluate import model_domain
-    from .predictor import Predictor
-    from .registry import default_model
-
     model = args.model if args.model is not None else default_model(args.domain or "ngsim")
     predictor = Predictor(model, threads=args.threads)
     domain = model_domain(predictor.spec, args.domain)
@@ -221,7 +143,7 @@ def _resolve(args: argparse.Namespace):
 
 
 def _table4_line(domain: Domain) -> str:
-    row = _TABLE4_ROW.get(domain.name)
+    row = TABLE4_ROW.get(domain.name)
     if row is None:
         return "paper Table 4: no row for this domain"
     r = PAPER_TABLE4[row]
@@ -231,8 +153,6 @@ def _table4_line(domain: Domain) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import onnxruntime as ort
-
     if args.warmup < 0:
         raise PishguError(f"--warmup must be >= 0, got {args.warmup}")
     if args.data is not None and args.subjects is not None:
@@ -260,9 +180,9 @@ def run(args: argparse.Namespace) -> int:
 
     batched = time_frames(predictor.predict, frames, max_frames, seconds, args.warmup, progress, "batched")
     used = [frames[i % len(frames)] for i in range(min(len(batched["ms"]), len(frames)))]
-    session = predictor._session  # the raw onnxruntime call, for what Predictor's checks cost
-    raw = time_frames(lambda f: session.run(None, {session.get_inputs()[0].name: f}), used,
-                      len(batched["ms"]), seconds, args.warmup)
+    session = predictor.session  # the raw onnxruntime call, for what Predictor's checks cost
+    feed_of = {id(f): predictor.session_inputs(f) for f in used}  # prepared outside the timing
+    raw = time_frames(lambda f: session.run(None, feed_of[id(f)]), used, len(batched["ms"]), seconds, args.warmup)
     result = _summary(batched)
     subjects = batched["subjects"]
     result = {
@@ -292,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
             "frames": single["frames"],
             "batched_speedup": single["frame_ms"]["mean"] / result["frame_ms"]["mean"],
         }
-    row = _TABLE4_ROW.get(domain.name)
+    row = TABLE4_ROW.get(domain.name)
     if row is not None:
         result["paper_table4"] = dict(PAPER_TABLE4[row], row=row, hardware="Jetson Xavier NX / Nano CPU")
     result["peak_rss_mb"] = peak_rss_mb()

@@ -1,6 +1,6 @@
 """Train one recipe on all five ETH/UCY splits (and optionally US-101); one summary JSON per recipe.
 
-    python benchmarks/ablation_sweep.py NAME [--splits eth,hotel,...] -- <python -m export train options>
+    python experiments/ablation_sweep.py NAME [--splits eth,hotel,...] -- <python -m export train options>
 
 Writes runs/sweep/NAME/<split>/ (checkpoints, ONNX) and runs/sweep/NAME/summary.json:
 per split the best-validation epoch, val and test ADE/FDE measured through the exported ONNX

@@ -1,0 +1,79 @@
+"""``pishgu-edge serve``: the Ray Serve deployment of `pishgu_edge.serve` on this machine, until Ctrl-C.
+
+Starts a local Ray instance of its own (``--address`` joins a running cluster instead), deploys
+``--replicas`` replicas of ``--model`` behind ``http://HOST:PORT`` (``POST /predict``,
+``GET /healthz``, ``GET /model``) and waits. Needs the ``serve`` extra; Ray is imported only when the
+command runs. On a cluster, deploy serve_config.yaml with ``serve deploy`` instead.
+"""
+import argparse
+import os
+import sys
+import time
+
+from .args import add_threads, positive_int
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not 0 <= value < 10_000:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 10000), got {text!r}")
+    return value
+
+
+def port_number(text: str) -> int:
+    value = positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1-65535, got {value}")
+    return value
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """Register ``serve`` on an argparse subparsers object."""
+    p = subparsers.add_parser("serve", help="serve a model over HTTP with Ray Serve (the serve extra), until Ctrl-C",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="eth", help="bundled model name, domain or .onnx path (default eth)")
+    p.add_argument("--replicas", type=positive_int, default=1, metavar="N", help="replicas, one Predictor each")
+    p.add_argument("--port", type=port_number, default=8000, metavar="P", help="HTTP port (default 8000)")
+    p.add_argument("--host", default="127.0.0.1", help="HTTP address (default 127.0.0.1; 0.0.0.0: all interfaces)")
+    p.add_argument("--max-batch-size", type=positive_int, default=32, metavar="B",
+                   help="requests merged into one predict_frames call (default 32; 1: batching off)")
+    p.add_argument("--batch-wait-ms", type=non_negative_float, default=5.0, metavar="W",
+                   help="longest wait for a batch to fill after its first request (default 5 ms)")
+    p.add_argument("--address", default="local",
+                   help="Ray cluster to join (default: start a local Ray instance of its own)")
+    add_threads(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import serve as deployment  # PishguError (exit 2) if Ray Serve is not installed
+
+    app = deployment.build(args.model, replicas=args.replicas, max_batch_size=args.max_batch_size,
+                           batch_wait_ms=args.batch_wait_ms, threads=args.threads)
+    import ray
+    from ray import serve
+
+    local = args.address == "local"
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no reports to Ray's usage statistics server
+    # Locally: as many Ray CPUs as cores, or as replicas (one CPU each) if more were asked for.
+    ray.init(address=args.address, num_cpus=max(os.cpu_count() or 1, args.replicas) if local else None,
+             include_dashboard=False, log_to_driver=False)
+    try:
+        serve.start(http_options={"host": args.host, "port": args.port})
+        serve.run(app, name="pishgu", route_prefix="/")
+        url = f"http://{args.host}:{args.port}"
+        print(f"pishgu-edge serve: model {args.model!r}, {args.replicas} replica(s), batches of up to "
+              f"{args.max_batch_size} ({args.batch_wait_ms:g} ms wait) at {url}/predict "
+              f"({url}/healthz, {url}/model); Ctrl-C stops", flush=True)
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        print("pishgu-edge serve: stopping", file=sys.stderr, flush=True)
+    finally:
+        serve.shutdown()
+        ray.shutdown()
+    return 0

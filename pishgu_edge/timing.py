@@ -1,0 +1,164 @@
+"""Timing support shared by ``pishgu-edge bench`` and ``benchmarks/``: frames of realistic size and
+one timing loop.
+
+Frames
+------
+:func:`frame_sizes` draws each frame's subject count from a Poisson distribution with the domain's
+mean subjects per frame (the paper's Tables 1 and 4, ``Domain.frame_subjects``: NGSIM 158, UCY 8,
+ETH 3, VIRAT 5), clipped to [1, the domain's maximum]. :func:`synthetic_frames` fills them with
+random walks at plausible speeds in the model's units and frame rate (pedestrians about 1.3 m/s,
+vehicles about 15 m/s along a road, VIRAT about 20 px/s), spread over a scene of plausible size,
+so that `Predictor`'s speed check passes and the numbers the network sees look like real ones.
+
+Timing
+------
+:func:`time_calls` times a function call by call, in wall time and in the calling thread's CPU
+time (with one onnxruntime thread the call runs on the caller, and CPU time does not count the
+time other processes held the core: compare it with wall time on a shared machine).
+:func:`interleaved` times several functions in alternating short bursts, so that machine noise
+hits them alike, and gives per function the median time per call of every round.
+"""
+import platform
+import sys
+import time
+from typing import Any, Callable, Dict, Hashable, List, Mapping, NamedTuple, Optional, Sequence, Union
+
+import numpy as np
+
+from .domains import Domain
+from .errors import PishguError
+
+try:
+    import resource
+except ImportError:  # not on Windows
+    resource = None
+
+__all__ = ["frame_sizes", "synthetic_frames", "Timing", "time_calls", "interleaved", "cpu_model", "peak_rss_mb"]
+
+# Typical speed (units per second) and scene size (units) of synthetic subjects.
+_SPEED = {("vehicles", "m"): 15.0, ("pedestrians", "m"): 1.3, ("pedestrians", "px"): 20.0}
+_SCENE = {("vehicles", "m"): 600.0, ("pedestrians", "m"): 20.0, ("pedestrians", "px"): 1000.0}
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------------
+def frame_sizes(domain: Domain, count: int, rng: np.random.Generator, subjects: Optional[int] = None) -> List[int]:
+    """`count` subject counts: fixed `subjects`, else Poisson(mean) clipped to [1, max] of the domain."""
+    if subjects is not None:
+        return [int(subjects)] * count
+    mean, most = domain.frame_subjects
+    if mean < 1:
+        raise PishguError(f"domain {domain.name!r} has no subjects-per-frame statistics; pass --subjects N")
+    return np.clip(rng.poisson(mean, count), 1, max(most, 1)).astype(int).tolist()
+
+
+def synthetic_frames(domain: Domain, sizes: Sequence[int], rng: np.random.Generator) -> List[np.ndarray]:
+    """One float32 (n, t_in, 2) frame per entry of `sizes`: random walks at plausible speeds."""
+    kind = (domain.subjects, domain.units)
+    speed = _SPEED.get(kind, 1.3)
+    scene = _SCENE.get(kind, 20.0)
+    dt = 1.0 / domain.fps
+    frames = []
+    for n in sizes:
+        if domain.subjects == "vehicles":  # along a road (+y), a few lanes wide
+            start = np.stack([rng.uniform(0, 20, n), rng.uniform(0, scene, n)], -1)
+            heading = np.full(n, np.pi / 2) + rng.normal(0, 0.02, n)
+            v0 = np.clip(rng.normal(speed, 0.25 * speed, n), 0.2 * speed, None)
+        else:
+            start = rng.uniform(0, scene, (n, 2))
+            heading = rng.uniform(-np.pi, np.pi, n)
+            v0 = np.clip(rng.normal(speed, 0.3 * speed, n), 0.0, None)
+        velocity = np.stack([np.cos(heading), np.sin(heading)], -1) * v0[:, None]  # (n, 2)
+        # Velocity drifts as a random walk (5% of the speed per step).
+        drift = np.cumsum(rng.normal(0, 0.05 * speed, (n, domain.t_in, 2)), axis=1)
+        steps = (velocity[:, None, :] + drift) * dt
+        steps[:, 0] = 0.0
+        frames.append((start[:, None, :] + np.cumsum(steps, axis=1)).astype(np.float32))
+    return frames
+
+
+# --------------------------------------------------------------------------------------------
+# Timing
+# --------------------------------------------------------------------------------------------
+class Timing(NamedTuple):
+    """Seconds, float64 arrays: per call (:func:`time_calls`) or per round (:func:`interleaved`);
+    ``wall`` the wall-clock time, ``cpu`` the calling thread's CPU time."""
+
+    wall: np.ndarray
+    cpu: np.ndarray
+
+
+def _args(items: Optional[Sequence[Any]], i: int) -> tuple:
+    return () if items is None else (items[i % len(items)],)
+
+
+def time_calls(fn: Callable[..., Any], items: Optional[Sequence[Any]] = None, calls: Optional[int] = None,
+               seconds: Optional[float] = None, warmup: int = 0, start: int = 0,
+               on_call: Optional[Callable[[], Any]] = None) -> Timing:
+    """Call ``fn(item)`` on `items` cycled (``fn()`` without items): `warmup` calls untimed (items
+    0, 1, ...), then timed one call at a time from item `start` on, until `calls` calls are done or
+    `seconds` have passed (at least 3 calls then); either may be None, not both. ``on_call`` runs
+    after each timed call, outside the timing (a progress bar)."""
+    if calls is None and seconds is None:
+        raise ValueError("time_calls: give calls or seconds")
+    for i in range(warmup):
+        fn(*_args(items, i))
+    wall, cpu = [], []
+    clock, cpu_clock = time.perf_counter, time.thread_time
+    deadline = None if seconds is None else clock() + seconds
+    i = 0
+    while (calls is None or i < calls) and (deadline is None or clock() < deadline or i < 3):
+        args = _args(items, start + i)
+        c0, t0 = cpu_clock(), clock()
+        fn(*args)
+        wall.append(clock() - t0)
+        cpu.append(cpu_clock() - c0)
+        i += 1
+        if on_call is not None:
+            on_call()
+    return Timing(np.asarray(wall, dtype=np.float64), np.asarray(cpu, dtype=np.float64))
+
+
+def interleaved(fns: Mapping[Hashable, Callable[..., Any]], rounds: int, calls: Union[int, Mapping[Hashable, int]],
+                items: Optional[Sequence[Any]] = None, warmup: int = 0) -> Dict[Hashable, Timing]:
+    """Time every function of `fns` for a burst of `calls` calls (one count, or one per function)
+    per round, `rounds` rounds, after `warmup` untimed calls each. Every function sees the same
+    `items` (cycled, as in :func:`time_calls`, continuing from round to round). Returns per function
+    the median wall and CPU time per call of each round (one entry per round): compare functions
+    round by round (the median of per-round ratios) to cancel machine noise."""
+    count = calls if isinstance(calls, Mapping) else {name: calls for name in fns}
+    for fn in fns.values():
+        time_calls(fn, items, calls=0, warmup=warmup)
+    wall: Dict[Hashable, List[float]] = {name: [] for name in fns}
+    cpu: Dict[Hashable, List[float]] = {name: [] for name in fns}
+    for r in range(rounds):
+        for name, fn in fns.items():
+            t = time_calls(fn, items, calls=count[name], start=r * count[name])
+            wall[name].append(float(np.median(t.wall)))
+            cpu[name].append(float(np.median(t.cpu)))
+    return {name: Timing(np.asarray(wall[name]), np.asarray(cpu[name])) for name in fns}
+
+
+# --------------------------------------------------------------------------------------------
+# The machine
+# --------------------------------------------------------------------------------------------
+def cpu_model() -> str:
+    """The CPU's model name, as far as the platform tells."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def peak_rss_mb() -> Optional[float]:
+    """This process's peak resident memory in MB (None where the platform does not say)."""
+    if resource is None:
+        return None
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)  # bytes on macOS, KiB elsewhere
+

@@ -1,0 +1,77 @@
+"""Bounded neighbourhoods: exact against brute force, the same on both paths, linear in memory."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import pishgu_edge.neighbours as nb
+from pishgu_edge.neighbours import neighbour_lists
+
+
+def brute_force(xy, radius, k, frame):
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    near = (d < radius) & (frame[:, None] == frame[None])
+    np.fill_diagonal(near, False)
+    return [set(np.argsort(np.where(near[i], d[i], np.inf), kind="stable")[: min(k, near[i].sum())].tolist())
+            for i in range(len(xy))]
+
+
+def as_sets(lists):
+    return [set(row[row >= 0].tolist()) for row in lists]
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(0, 60), k=st.integers(1, 12), radius=st.floats(0.5, 20), frames=st.integers(1, 4),
+       seed=st.integers(0, 2**16), grid=st.booleans())
+def test_lists_are_the_k_nearest_within_the_radius(n, k, radius, frames, seed, grid):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-30, 30, (n, 2)).round(1)  # rounding makes exact distance ties common
+    frame = rng.integers(0, frames, n)
+    saved, nb.DENSE_MAX = nb.DENSE_MAX, (-1 if grid else 10**9)
+    try:
+        got = neighbour_lists(xy, radius, k, frame)
+    finally:
+        nb.DENSE_MAX = saved
+    assert got.shape == (n, k) and got.dtype == np.int64
+    want = brute_force(xy, radius, k, frame)
+    for i, (row, ref) in enumerate(zip(as_sets(got), want)):
+        assert len(row) == len(ref) and i not in row
+        # The same count; with ties at the k-th distance the members may differ, the distances may not.
+        d = np.linalg.norm(xy - xy[i], axis=1)
+        assert sorted(d[list(row)].round(9)) == sorted(d[list(ref)].round(9))
+        assert all(frame[j] == frame[i] and d[j] < radius for j in row)
+
+
+def test_many_small_frames_take_all_pairs_within_each_and_agree_with_the_grid(monkeypatch):
+    rng = np.random.default_rng(1)
+    frame = np.repeat(np.arange(80), rng.integers(1, 12, 80))  # predict_frames: many small frames
+    xy = rng.uniform(0, 8, (len(frame), 2)).round(1)  # frames overlap in space: only the index separates them
+    got = neighbour_lists(xy, 3.0, 4, frame)  # n > DENSE_MAX, every frame <= DENSE_MAX: the frame-pairs path
+    for i, (row, ref) in enumerate(zip(as_sets(got), brute_force(xy, 3.0, 4, frame))):
+        d = np.linalg.norm(xy - xy[i], axis=1)
+        assert sorted(d[list(row)].round(9)) == sorted(d[list(ref)].round(9))
+    monkeypatch.setattr(nb, "DENSE_MAX", 0)  # the cell grid: the same distances
+    grid = neighbour_lists(xy, 3.0, 4, frame)
+    for i, (a, b) in enumerate(zip(as_sets(got), as_sets(grid))):
+        d = np.linalg.norm(xy - xy[i], axis=1)
+        assert sorted(d[list(a)].round(9)) == sorted(d[list(b)].round(9))
+
+
+def test_grid_and_dense_agree_on_a_large_frame(monkeypatch):
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 120, (700, 2))
+    dense = neighbour_lists(xy, 10.0, 8)
+    monkeypatch.setattr(nb, "DENSE_MAX", 0)
+    assert as_sets(neighbour_lists(xy, 10.0, 8)) == as_sets(dense)
+
+
+def test_huge_and_far_coordinates_do_not_overflow():
+    xy = np.array([[4.5e6, 5e5], [4.5e6 + 1, 5e5], [-3e38, 3e38], [3e38, -3e38]] + [[1e9 + i, 0] for i in range(300)])
+    lists = neighbour_lists(xy, 10.0, 4)
+    assert set(lists[0]) == {1, -1} and set(lists[2]) == {-1}
+    assert len(set(lists[100][lists[100] >= 0])) == 4
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_no_neighbours_for_tiny_frames(n):
+    assert (neighbour_lists(np.zeros((n, 2)), 5.0, 3) == -1).all()
