@@ -22,11 +22,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CROWD = "import numpy as np, sys\nfrom pishgu_edge import Predictor\nfrom pishgu_edge.timing import peak_rss_mb\n" \
-        "p = Predictor(sys.argv[1])\nrng = np.random.default_rng(0)\nbase = peak_rss_mb()\n" \
-        "x = {crowd}\np.predict(x)\nprint(base, peak_rss_mb())\n"
-
-
 def walkers(rng: np.random.Generator, n: int, side: float, t_in: int, fps: float) -> np.ndarray:
     """Pedestrians at about 1.3 m/s in random directions, uniformly over a side x side square."""
     heading = rng.uniform(-np.pi, np.pi, n)
@@ -47,7 +42,16 @@ def main(argv=None) -> int:
                         "(default: every bundled own model)")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--json")
+    parser.add_argument("--peak-rss-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.peak_rss_child:  # print the peak RSS after loading, then after predicting the 5,000 crowd
+        from pishgu_edge.timing import peak_rss_mb
+
+        predictor = Predictor(args.model)
+        loaded = peak_rss_mb()
+        predictor.predict(walkers(np.random.default_rng(0), 5000, 300.0, predictor.spec.t_in, predictor.spec.fps))
+        print(loaded, peak_rss_mb())
+        return 0
     out = {}
 
     predictor = Predictor(args.model)
@@ -58,10 +62,9 @@ def main(argv=None) -> int:
     fns = {n: functools.partial(predictor.predict, x) for n, x in frames.items()}
     t = interleaved(fns, args.rounds, {158: 20, 5000: 2}, warmup=1)
     per = {n: float(np.median(t[n].wall)) / n * 1e6 for n in frames}
-    crowd = f"np.asarray(__import__('benchmarks.crowd', fromlist=['walkers']).walkers(rng, 5000, 300.0, {spec.t_in}, " \
-            f"{spec.fps}))"
-    rss = subprocess.run([sys.executable, "-c", CROWD.format(crowd=crowd), args.model], capture_output=True,
-                         text=True, cwd=ROOT, check=True).stdout.split()
+    # Peak memory in a fresh process of its own (this one holds the other frames and models).
+    rss = subprocess.run([sys.executable, __file__, "--model", args.model, "--peak-rss-child"], capture_output=True,
+                         text=True, check=True).stdout.split()
     out["crowd"] = {"model": spec.name, "us_per_subject_158": per[158], "us_per_subject_5000": per[5000],
                     "ratio_5000_to_158": per[5000] / per[158], "peak_rss_mb_before": float(rss[0]),
                     "peak_rss_mb_after_5000": float(rss[1])}

@@ -165,7 +165,7 @@ class Predictor:
         if array.ndim != 3 or array.shape[1:] != (t_in, 2):
             raise InputError(f"{what} has shape {array.shape[1:] if single else array.shape}; expected {expected}: "
                              f"the last {t_in} positions at {self.spec.fps:g} Hz, oldest first")
-        # float64 stays float64 (a large origin keeps its precision until _run subtracts it); the rest is float32.
+        # float64 stays float64 (a large origin keeps its precision until _feed subtracts it); the rest is float32.
         dtype = np.float64 if array.dtype == np.float64 else np.float32
         with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf, caught below
             out = np.ascontiguousarray(array, dtype=dtype)  # the caller's array is never changed
@@ -247,27 +247,35 @@ class Predictor:
             return future.astype(positions.dtype, copy=False)
         return future.astype(positions.dtype) + origin.astype(positions.dtype)
 
-    def _run(self, positions: np.ndarray) -> np.ndarray:
-        """Future of one validated frame (float32 or float64; float64 in gives float64 out)."""
-        return self._infer(positions)
+    def _prepare(self, positions: Any, where: str = ""):
+        """Validated, speed-checked (n, t_in, 2) array of one frame, and its track ids (None for an array);
+        `where` prefixes every message (which frame of several)."""
+        if isinstance(positions, Mapping):
+            ids = list(positions)
+            # labels formatted only for an error message (a key's __repr__ may fail, and costs time)
+            arrays = [self._validate(positions[i], _Label(i, where), single=True) for i in ids]
+            frame = np.concatenate(arrays) if arrays else np.zeros((0, self.spec.t_in, 2), np.float32)
+        else:
+            ids, frame = None, self._validate(positions, f"{where}positions")
+        try:
+            self._check_speed(frame, ids)
+        except InputError as e:
+            if not where:
+                raise
+            raise InputError(f"{where}{e}") from None
+        return frame, ids
+
+    @staticmethod
+    def _by_id(future: np.ndarray, ids: Optional[List[Hashable]]):
+        return future if ids is None else {track_id: future[i] for i, track_id in enumerate(ids)}
 
     def predict(self, positions: Union[np.ndarray, Mapping[Hashable, Any]]):
         """(n, t_in, 2) array -> (n, t_out, 2) array; or {track_id: (t_in, 2)} -> {track_id: (t_out, 2)}.
 
         All subjects of one call form one frame (one graph): neighbours influence each other.
         """
-        if isinstance(positions, Mapping):
-            ids = list(positions)
-            if not ids:
-                return {}
-            # labels formatted only for an error message (a key's __repr__ may fail, and costs time)
-            frame = np.concatenate([self._validate(positions[i], _Label(i), single=True) for i in ids])
-            self._check_speed(frame, ids)
-            future = self._run(frame)
-            return {track_id: future[i] for i, track_id in enumerate(ids)}
-        frame = self._validate(positions)
-        self._check_speed(frame)
-        return self._run(frame)
+        frame, ids = self._prepare(positions)
+        return self._by_id(self._infer(frame), ids)
 
     def predict_frames(self, frames: Sequence[Union[np.ndarray, Mapping[Hashable, Any]]]) -> List[Any]:
         """Many independent frames at once: one result per frame, each what `predict(frame)` returns.
@@ -278,29 +286,15 @@ class Predictor:
         if isinstance(frames, (np.ndarray, Mapping)):
             raise InputError("predict_frames takes a sequence of frames (arrays or {track_id: track} mappings); "
                              "for one frame use predict")
-        prepared, keys = [], []
-        for k, frame in enumerate(frames):
-            if isinstance(frame, Mapping):
-                ids = list(frame)
-                arrays = [self._validate(frame[i], _Label(i, f"frame {k}: "), single=True) for i in ids]
-                array = np.concatenate(arrays) if arrays else np.zeros((0, self.spec.t_in, 2), np.float32)
-                keys.append(ids)
-            else:
-                array = self._validate(frame, f"frame {k}: positions")
-                keys.append(None)
-            try:
-                self._check_speed(array)
-            except InputError as e:
-                raise InputError(f"frame {k}: {e}") from None
-            prepared.append(array)
+        prepared = [self._prepare(frame, f"frame {k}: ") for k, frame in enumerate(frames)]
         if not prepared:
             return []
+        arrays = [frame for frame, _ in prepared]
         if self.spec.neighbour_radius > 0:  # neighbour lists never cross frames: one call for all
-            futures = self._run_frames(prepared)
+            futures = self._run_frames(arrays)
         else:  # the whole call is one fully connected graph: one call per frame
-            futures = [self._run(array) for array in prepared]
-        return [future if ids is None else {track_id: future[i] for i, track_id in enumerate(ids)}
-                for future, ids in zip(futures, keys)]
+            futures = [self._infer(array) for array in arrays]
+        return [self._by_id(future, ids) for future, (_, ids) in zip(futures, prepared)]
 
     def _run_frames(self, prepared: List[np.ndarray]) -> List[np.ndarray]:
         sizes = np.array([len(a) for a in prepared])
