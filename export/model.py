@@ -109,6 +109,13 @@ class PishguConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @property
+    def takes_context(self) -> bool:
+        """Whether the network can take context subjects: others of the frame that enter every subject's GIN
+        sum without being predicted (how a frame is split across threads). The fully connected GIN only: a
+        subject's neighbour lists and the dense interaction term would have to reach into the context."""
+        return not self.neighbour_radius and not self.interaction
+
 
 def conv_rows(t_in: int) -> tuple[int, int, int]:
     """Feature-map heights after each stride-2 convolution (no padding)."""
@@ -158,11 +165,13 @@ class GIN(nn.Module):
         self.nn = MLP(d, d // 2, d // 4, slope)
         self.nn2 = MLP(d, d // 2, d // 4, slope)
 
-    def forward(self, f, frame_index=None, n_frames: int | None = None, neighbours=None):
+    def forward(self, f, frame_index=None, n_frames: int | None = None, neighbours=None, context_sum=None):
         if neighbours is not None:  # bounded neighbourhoods (n, K), -1 padded
             others = (f[neighbours.clamp_min(0)] * (neighbours >= 0)[..., None].to(f.dtype)).sum(1)
-        elif frame_index is None:  # one frame
+        elif frame_index is None:  # one frame, plus the features of its context subjects (not predicted)
             others = f.sum(0, keepdim=True) - f
+            if context_sum is not None:
+                others = others + context_sum
         else:
             totals = f.new_zeros(n_frames, f.shape[1]).index_add_(0, frame_index, f)
             others = totals[frame_index] - f
@@ -316,11 +325,24 @@ class Pishgu(nn.Module):
         agg = phi.new_zeros(n, phi.shape[1]).index_add_(0, i, phi)
         return self.inter_out(F.leaky_relu(self.inter_mid(agg), slope))
 
-    def encode(self, x, disp, frame_index=None, n_frames=None, extra=None, neighbours=None):
+    def features(self, x, disp):
+        """fc on [coordinates, steps]: (n, 8 T_in), what the GIN sums over a frame."""
+        n = x.shape[0]
+        return F.leaky_relu(self.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), self.config.negative_slope)
+
+    def context_sum(self, context):
+        """(1, 8 T_in): the summed features of context subjects (same frame, not predicted), or None."""
+        if context is None:
+            return None
+        if not self.config.takes_context:
+            raise ValueError("context subjects need the fully connected GIN (no neighbour_radius, no interaction)")
+        x, _ = self.to_frame(context)
+        return self.features(x, step_displacements(x)).sum(0, keepdim=True)
+
+    def encode(self, x, disp, frame_index=None, n_frames=None, extra=None, neighbours=None, context_sum=None):
         """fc on [coordinates, steps], the GIN over the frame (+ the interaction term): (n, T_in, 2)."""
         c, n, slope = self.config, x.shape[0], self.config.negative_slope
-        f = F.leaky_relu(self.fc(torch.cat([x.reshape(n, -1), disp.reshape(n, -1)], 1)), slope)
-        g = self.conv1(f, frame_index, n_frames, neighbours)
+        g = self.conv1(self.features(x, disp), frame_index, n_frames, neighbours, context_sum)
         if extra is not None:
             g = g + extra
         return F.leaky_relu(g, slope).reshape(n, c.t_in, 2)
@@ -354,11 +376,14 @@ class Pishgu(nn.Module):
             offsets = (offsets[..., :1] * u[:, None] + offsets[..., 1:] * left[:, None]) * inv[:, None]
         return last + offsets
 
-    def forward(self, positions, frame_index=None, n_frames: int | None = None, neighbours=None):
+    def forward(self, positions, frame_index=None, n_frames: int | None = None, neighbours=None, context=None):
         """positions (n, T_in, 2) absolute, oldest first -> absolute future positions (n, T_out, 2).
 
         frame_index (n,) long assigns subjects to frames when a batch holds several (n_frames of them);
-        neighbours (n, K) long, -1 padded, the lists of a model with a radius (computed when not given).
+        neighbours (n, K) long, -1 padded, the lists of a model with a radius (computed when not given);
+        context (m, T_in, 2): further subjects of the one frame that every subject's GIN sum sees but that
+        are not predicted (`PishguConfig.takes_context`): predicting a frame in parts with the rest as
+        context gives the whole frame's prediction.
         """
         _, h2, h3 = conv_rows(self.config.t_in)
         if neighbours is None:
@@ -366,7 +391,7 @@ class Pishgu(nn.Module):
         x, undo = self.to_frame(positions)
         disp = step_displacements(x)
         extra = self.interaction_term(positions, frame_index, n_frames, neighbours)
-        g = self.encode(x, disp, frame_index, n_frames, extra, neighbours)
+        g = self.encode(x, disp, frame_index, n_frames, extra, neighbours, self.context_sum(context))
         h = self.cbam1(self.first_conv(disp, g))
         h = self.cbam2(self.pair_conv(h, self.conv2Db, h2))
         h = self.cbam3(self.pair_conv(h, self.conv2Dc, h3))

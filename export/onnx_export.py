@@ -24,7 +24,7 @@ import onnx
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from pishgu_edge.card import INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
+from pishgu_edge.card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
 from pishgu_edge.neighbours import neighbour_lists, neighbour_offsets
 
 from .model import CBAM, INTERACTION_TINY, Pishgu, PishguConfig, conv_rows
@@ -90,7 +90,7 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 def cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int):
-    """CBAM on a channels-last map x (n * rows, channels); returns (n * keep_rows, channels), or for
+    """CBAM on a channels-last map x (n * rows, channels); returns (n, keep_rows, channels), or for
     one row the channel-gated map (n, C) and the spatial gate (n, 1) apart.
 
     No reduction over a middle axis and no Concat: the channel gate's mean over rows is a product of
@@ -133,8 +133,7 @@ def cbam(g: _Graph, x: str, cbam: CBAM, rows: int, channels: int, keep_rows: int
         return gated, spatial  # the caller scales the next product's output instead
     if keep_rows < rows:
         gated = g.rows(gated, 0, keep_rows)
-    out = g.op("Mul", gated, g.op("Unsqueeze", spatial, g.const([2])))  # (n, keep_rows, C)
-    return g.reshape(out, [-1, channels])
+    return g.op("Mul", gated, g.op("Unsqueeze", spatial, g.const([2])))  # (n, keep_rows, C): pair_conv reshapes it
 
 
 @dataclass
@@ -191,13 +190,13 @@ def _track_maps(t: int, t_out: int) -> dict:
     return {"eye": eye, "last": last, "swap": swap, "diff": diff, "to_end": to_end}
 
 
-def to_frame(g: _Graph, model: Pishgu) -> FrameView:
-    """`Pishgu.to_frame`."""
+def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
+    """`Pishgu.to_frame` of the graph input `source` (the positions, or the context subjects)."""
     c, t = model.config, model.config.t_in
     maps = _track_maps(t, c.t_out)
     eye, rel = maps["eye"], maps["eye"] - maps["last"]
-    flat = g.reshape(INPUT_NAME, [-1, 2 * t])
-    nb = neighbour_view(g) if c.neighbour_radius else None
+    flat = g.reshape(source, [-1, 2 * t])
+    nb = neighbour_view(g) if c.neighbour_radius and source == INPUT_NAME else None
     if c.frame == "absolute":
         return FrameView(flat, flat, eye, None, nb)
     if c.frame == "last":
@@ -306,19 +305,23 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     return g.gemm(mid, w_out @ into, b_out @ into, name="inter_out")
 
 
-def encode(g: _Graph, model: Pishgu, frame: FrameView) -> str:
+def encode(g: _Graph, model: Pishgu, frame: FrameView, context: Optional[FrameView] = None) -> str:
     """`Pishgu.encode` up to its last activation: (n, 4 T_in) = [MLP0 | MLP1] of the GIN.
 
     `Pishgu.encode` = leaky(MLP0 + MLP1 (+ interaction)); `first_conv` adds and activates them, fused
     into its patch product. fc on [x, steps(x)] is one product (the steps are a fixed map of x);
     MLP0's and MLP1's first layers are one product, and MLP1 sees (frame sum - self), linear, so
-    z = f @ [W0, -W1] + (sum over the frame of f) @ [0, W1] + b.
+    z = f @ [W0, -W1] + (sum over the frame of f) @ [0, W1] + b. Context subjects (`Pishgu.context_sum`) add
+    their features to the frame sum.
     """
     c, t, leaky = model.config, model.config.t_in, model.config.negative_slope
     diff = _track_maps(t, c.t_out)["diff"]
     w_fc = _np(model.fc.weight)
     w_eff = w_fc[:, : 2 * t].T + diff @ w_fc[:, 2 * t:].T
-    f = g.gemm(frame.src, frame.pre @ w_eff, _np(model.fc.bias), act="LeakyRelu", alpha=leaky)
+    def features(view: FrameView) -> str:
+        return g.gemm(view.src, view.pre @ w_eff, _np(model.fc.bias), act="LeakyRelu", alpha=leaky)
+
+    f = features(frame)
     gin = model.conv1
     w0, w1 = _np(gin.nn.l1.weight).T * (1 + _np(gin.eps)[0]), _np(gin.nn2.l1.weight).T
     biases = np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)])
@@ -327,6 +330,8 @@ def encode(g: _Graph, model: Pishgu, frame: FrameView) -> str:
         z = g.gemm(f, np.concatenate([w0, np.zeros_like(w1)], 1), c=others, act="LeakyRelu", alpha=leaky)
     else:
         total = g.op("ReduceSum", f, g.const([0]), keepdims=1)  # (1, 8T)
+        if context is not None:  # (m, T_in, 2), m >= 0: a sum over no rows is 0
+            total = g.op("Add", total, g.op("ReduceSum", features(context), g.const([0]), keepdims=1))
         shared = g.gemm(total, np.concatenate([np.zeros_like(w0), w1], 1), biases)
         z = g.gemm(f, np.concatenate([w0, -w1], 1), c=shared, act="LeakyRelu", alpha=leaky)
     d_hidden, d_out = w0.shape[1], gin.nn.l2.weight.shape[0]  # d_out = 2T
@@ -369,7 +374,7 @@ def first_conv(g: _Graph, model: Pishgu, frame: FrameView, z: str) -> str:
 
 
 def pair_conv(g: _Graph, x: str, conv: torch.nn.Conv2d, leaky: float) -> str:
-    """`Pishgu.pair_conv`: a (2, 1) stride-2 conv on a channels-last map (n * 2 rows_out, c_in), one product."""
+    """`Pishgu.pair_conv`: a (2, 1) stride-2 conv on a channels-last map (n, 2 rows_out, c_in), one product."""
     c_in = conv.weight.shape[1]
     weight = _np(conv.weight)[:, :, :, 0].transpose(2, 1, 0).reshape(2 * c_in, -1)  # (kh, c_in) x c_out
     return g.gemm(g.reshape(x, [-1, 2 * c_in]), weight, _np(conv.bias), act="LeakyRelu", alpha=leaky)
@@ -381,8 +386,9 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
     The 1x1 conv to 2 T_out steps, then the cumulative sum as an upper-triangular product (folded into
     the conv when there is no activation between them), the constant-velocity residual ((k + 1) * last
     step, linear in the input) and the last position (both folded into one product). The last spatial
-    gate is one number per subject, s: conv_d(gated * s) = s * (gated @ W) + b, so the scaling happens
-    on the 2 T_out outputs instead of the 256 channels.
+    gate is one number per subject, s: conv_d(gated * s) = s * (gated @ W) + b, so without an output
+    activation the scaling happens on the 2 T_out outputs instead of the 256 channels (with one, on the
+    channels, so that the bias and the activation fuse into the product).
     """
     c, t, leaky = model.config, model.config.t_in, model.config.negative_slope
     n_out = 2 * c.t_out
@@ -398,9 +404,8 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
         for k in range(c.t_out):
             ramp[2 * (t - 1): 2 * t, 2 * k: 2 * k + 2] += (k + 1) * np.eye(2)
             ramp[2 * (t - 2): 2 * (t - 1), 2 * k: 2 * k + 2] -= (k + 1) * np.eye(2)
-    if c.output_activation:
-        scaled = g.op("Mul", g.op("MatMul", gated, g.const(w_d, "conv_d")), spatial)
-        steps = g.op("LeakyRelu", g.op("Add", scaled, g.const(b_d, "conv_d_b")), alpha=leaky)
+    if c.output_activation:  # gate the 256 inputs, so that the bias and the activation fuse into the product
+        steps = g.gemm(g.op("Mul", gated, spatial), w_d, b_d, act="LeakyRelu", name="conv_d", alpha=leaky)
     else:  # the cumulative sum folds into the conv
         offsets = g.op("Mul", g.op("MatMul", gated, g.const(w_d @ cumsum, "conv_d")), spatial)
         b_off = b_d @ cumsum
@@ -436,6 +441,8 @@ def _model(g: _Graph, config: PishguConfig, outputs: dict) -> onnx.ModelProto:
         if tensor != name:
             g.nodes.append(helper.make_node("Identity", [tensor], [name], name=f"out_{name}"))
     inputs = [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["n", config.t_in, 2])]
+    if config.takes_context:
+        inputs.append(helper.make_tensor_value_info(CONTEXT_NAME, TensorProto.FLOAT, ["m", config.t_in, 2]))
     if config.neighbour_radius:
         inputs.append(helper.make_tensor_value_info(NEIGHBOURS_NAME, TensorProto.INT64, ["n", config.max_neighbours]))
         if config.interaction:
@@ -458,7 +465,8 @@ def blocks(model: Pishgu) -> tuple[_Graph, dict]:
     leaky = c.negative_slope
     g = _Graph()
     out = {"frame": to_frame(g, model)}
-    out["encode"] = encode(g, model, out["frame"])
+    out["context"] = to_frame(g, model, CONTEXT_NAME) if c.takes_context else None
+    out["encode"] = encode(g, model, out["frame"], out["context"])
     out["first_conv"] = first_conv(g, model, out["frame"], out["encode"])
     out["cbam1"] = cbam(g, out["first_conv"], model.cbam1, conv_rows(c.t_in)[0], 64, 2 * h2)
     out["conv2"] = pair_conv(g, out["cbam1"], model.conv2Db, leaky)
@@ -493,9 +501,12 @@ def attach_card(proto: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
     return proto
 
 
-def graph_inputs(config: PishguConfig, positions: np.ndarray) -> dict:
-    """The graph's inputs for one frame: positions, and the neighbour lists where the model has a radius."""
+def graph_inputs(config: PishguConfig, positions: np.ndarray, context: Optional[np.ndarray] = None) -> dict:
+    """The graph's inputs for one frame: positions, the context subjects where the graph takes them (none by
+    default), and the neighbour lists where the model has a radius."""
     feed = {INPUT_NAME: positions}
+    if config.takes_context:
+        feed[CONTEXT_NAME] = np.zeros((0,) + positions.shape[1:], np.float32) if context is None else context
     if config.neighbour_radius:
         lists = neighbour_lists(positions[:, -1], config.neighbour_radius, config.max_neighbours)
         feed[NEIGHBOURS_NAME] = lists
@@ -506,7 +517,8 @@ def graph_inputs(config: PishguConfig, positions: np.ndarray) -> dict:
 
 def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248, 1024), seed: int = 0,
             scale: float = 10.0) -> dict:
-    """Max abs / relative difference between onnxruntime and torch over frames of `sizes` subjects.
+    """Max abs / relative difference between onnxruntime and torch over frames of `sizes` subjects (for graphs
+    that take context subjects: the frame predicted in two blocks, each with the other as its context).
 
     Also `rounding`: the worst ratio of onnxruntime's error to torch float32's own error, both
     against torch in float64. Near 1 means the graph is as exact as the framework itself, which is
@@ -533,6 +545,10 @@ def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248,
         got = session.run([OUTPUT_NAME], feed)[0]
         if got.shape != expected.shape:
             raise AssertionError(f"n={n}: onnx gives {got.shape}, torch {expected.shape}")
+        if model.config.takes_context and n > 1:  # the frame in two blocks, each with the other as context
+            h = n // 2
+            got = np.concatenate([session.run([OUTPUT_NAME], graph_inputs(model.config, a, b))[0]
+                                  for a, b in ((positions[:h], positions[h:]), (positions[h:], positions[:h]))])
         err = float(np.abs(got - expected).max())
         magnitude = max(1.0, float(np.abs(expected).max()))
         worst[n] = err

@@ -16,6 +16,10 @@ OUTPUT_NAME = "future"
 # -1 padded, and float32 (n, K, 2) offsets of each listed neighbour's last position from the subject's.
 NEIGHBOURS_NAME = "neighbours"
 OFFSETS_NAME = "neighbour_offsets"
+# Optional input of fully connected models: float32 (m, t_in, 2) further subjects of the same frame, which
+# every subject's sum over the frame sees but which are not predicted (m may be 0): the runtime predicts a
+# frame in row blocks on several threads, each block with the rest of the frame as its context.
+CONTEXT_NAME = "context"
 PREFIX = "pishgu."
 
 

@@ -5,44 +5,62 @@ drift: a model with `neighbour_radius` R > 0 in its card sees, for every subject
 subjects of its frame whose last observed positions lie closer than R (the K nearest where more do).
 Anything farther has exactly no influence on it.
 
-Small frames compare all pairs; large ones bucket subjects into R x R cells and compare each with
-the 3 x 3 cells around it, so time and memory grow with n (times the local density), never n x n.
+Small frames compare all pairs (in float32 after centring the frame in float64, redone in float64
+where float32 could decide wrongly); large ones bucket subjects into R x R cells and compare each
+with the 3 x 3 cells around it, so time and memory grow with n (times the local density), never
+n x n.
 """
 from typing import Optional
 
 import numpy as np
 
 DENSE_MAX = 256  # below this many subjects all pairs are cheaper than the cell grid
+_NO_KEY = np.int32(np.iinfo(np.int32).max)  # the sort key of a pair that is not a candidate
 
 
 def _dense_lists(xy: np.ndarray, frame: Optional[np.ndarray], r2: float, k: int, out: np.ndarray) -> None:
-    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])  # strided columns broadcast slowly
-    d2 = np.square(x[:, None] - x[None]) + np.square(y[:, None] - y[None])
-    near = d2 < r2
+    """All pairs, in float32 on coordinates centred in float64 first (the n x n buffers stay small enough not to
+    page-fault), exact where float32 could decide wrongly: pairs within its error of the radius, and rows whose
+    k-th and (k+1)-th nearest are within that error (or within 2^-15) of each other, are redone in float64.
+
+    Each pair's sort key is its squared distance's bit pattern (monotonic for non-negative floats) with the low
+    8 bits replaced by the neighbour's index (n <= 256), so one vectorised partition of int32 keys yields the
+    k nearest and who they are.
+    """
+    n = len(xy)
+    centred = xy - xy.mean(0)
+    x, y = centred[:, 0].astype(np.float32), centred[:, 1].astype(np.float32)
+    # float32 rounding of the centred coordinates moves a squared distance by at most ~ this fraction of it
+    error = 1e-6 * max(1.0, float(np.abs(centred).max()) / np.sqrt(r2))
+    d2 = x[:, None] - x
+    d2 *= d2
+    dy = y[:, None] - y
+    dy *= dy
+    d2 += dy
+    far = d2 >= r2
+    edge = np.abs(d2 - np.float32(r2)) <= np.float32(r2 * error)
+    if edge.any():  # on the radius to float32 precision: decide in float64
+        i, j = np.nonzero(edge)
+        far[i, j] = np.square(xy[i] - xy[j]).sum(-1) >= r2
     if frame is not None:
-        near &= frame[:, None] == frame[None]
-    np.fill_diagonal(near, False)
-    full = np.count_nonzero(near, axis=1) > k
-    if 2 * np.count_nonzero(full) > len(x):  # a crowd: the k nearest of every row by one partial sort
-        masked = np.where(near, d2, np.inf).astype(np.float32)  # float32 orders as well and sorts faster
-        nearest = np.argpartition(masked, k - 1, axis=1)[:, :k]
-        nearest[np.take_along_axis(masked, nearest, 1) == np.inf] = -1
-        out[:] = nearest
+        far |= frame[:, None] != frame[None]
+    np.fill_diagonal(far, True)
+    key = d2.view(np.int32) & np.int32(~0xFF)
+    key |= np.arange(n, dtype=np.int32)
+    key |= far.astype(np.int32) * _NO_KEY  # all bits: no candidate (an arithmetic mask beats a masked store here)
+    if n <= k:
+        out[:, :n] = np.where(key == _NO_KEY, -1, key & 0xFF)
         return
-    if full.any():  # a few rows with more than k: the k nearest, by a partial sort of just those rows
-        rows = np.flatnonzero(full)
-        nearest = np.argpartition(np.where(near[rows], d2[rows], np.inf), k - 1, axis=1)[:, :k]
-        near[rows] = False
-        near[rows[:, None], nearest] = True
-    i, j = np.nonzero(near)  # row-major: grouped by subject, at most k each
-    _scatter(i, j, out)
-
-
-def _scatter(i: np.ndarray, j: np.ndarray, out: np.ndarray) -> None:
-    """out[i, 0..] = j for pairs sorted by i, each i with at most out.shape[1] pairs."""
-    counts = np.bincount(i, minlength=out.shape[0])
-    rank = np.arange(len(i)) - np.repeat(np.cumsum(counts) - counts, counts)
-    out[i, rank] = j
+    key = np.partition(key, k, axis=1)  # [:, :k] the k smallest keys, [:, k] the next one
+    nearest, following = key[:, :k], key[:, k]
+    out[:] = np.where(nearest == _NO_KEY, -1, nearest & 0xFF)
+    kth = (nearest.max(1) & np.int32(~0xFF)).view(np.float32)
+    after = (following & np.int32(~0xFF)).view(np.float32)
+    unsure = np.flatnonzero((following != _NO_KEY) & (after - kth <= after * max(error, 2.0 ** -14)))
+    for i in unsure:  # a near tie at the k-th distance: the k nearest by exact distances
+        candidates = np.flatnonzero(~far[i])
+        exact = np.square(xy[candidates] - xy[i]).sum(-1)
+        out[i] = candidates[np.argpartition(exact, k - 1)[:k]]
 
 
 def _grid_pairs(xy: np.ndarray, frame: np.ndarray, radius: float):
@@ -110,7 +128,7 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
         return out
     frame = None if frame_index is None else np.asarray(frame_index, np.int64).reshape(n)
     r2 = float(radius) ** 2
-    if n <= DENSE_MAX:
+    if n <= min(DENSE_MAX, 256):  # the dense keys hold the neighbour's index in 8 bits
         _dense_lists(xy, frame, r2, k, out)
         return out
     if frame is not None and np.bincount(frame - frame.min()).max() <= DENSE_MAX:
@@ -136,6 +154,7 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
 def neighbour_offsets(last_xy, lists: np.ndarray) -> np.ndarray:
     """(n, K, 2) float32: each listed neighbour's last position minus the subject's, taken in float64 (0 padding)."""
     xy = np.asarray(last_xy, dtype=np.float64).reshape(-1, 2)
-    offsets = xy[np.maximum(lists, 0)] - xy[:, None, :]
-    offsets[lists < 0] = 0.0
+    own = np.arange(len(xy))[:, None]
+    offsets = np.take(xy, np.where(lists < 0, own, lists), axis=0)  # padding points at the subject itself: offset 0
+    offsets -= xy[:, None, :]
     return offsets.astype(np.float32)

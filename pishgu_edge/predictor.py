@@ -1,11 +1,13 @@
 """`Predictor`: one onnxruntime session, strict input checks, one `run` per frame for all subjects."""
+import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Dict, Hashable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import onnxruntime as ort
 
 from . import registry
-from .card import INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
+from .card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
 from .domains import DOMAINS
 from .errors import InputError, ModelError, PishguError
 from .neighbours import neighbour_lists, neighbour_offsets
@@ -17,6 +19,12 @@ from .tracks import TrackStream, _show
 MAX_SPEED = {("pedestrians", "m"): 15.0, ("vehicles", "m"): 100.0}
 # onnxruntime's own log: errors only (warnings of a foreign model would land in the host's output).
 LOG_SEVERITY = 3
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+SMALL_FRAME = 4  # up to this many subjects, _screen checks them in plain Python
+# With threads > 1, frames of at least this many subjects are predicted in row blocks, one per thread
+# (benchmarks/floor.py: below it one call on one core is as fast).
+SPLIT_MIN = 128
+BLOCK_LEAD = 12  # rows: about a pool thread's wake-up latency (~60 us measured here) of one frame's rows
 
 
 def _providers(providers: Any) -> List[Any]:
@@ -76,6 +84,8 @@ def _check_signature(session: ort.InferenceSession, spec: ModelSpec, where: str)
     names = [INPUT_NAME, NEIGHBOURS_NAME] if spec.neighbour_radius > 0 else [INPUT_NAME]
     if spec.neighbour_radius > 0 and len(inputs) == 3:
         names.append(OFFSETS_NAME)  # models whose neighbour term sees where neighbours are
+    if spec.neighbour_radius <= 0 and len(inputs) == 2:
+        names.append(CONTEXT_NAME)  # fully connected models that take context subjects
     if [i.name for i in inputs] != names or OUTPUT_NAME not in [o.name for o in outputs]:
         raise ModelError(f"{where}: expected inputs {names} and an output {OUTPUT_NAME!r}, found inputs "
                          f"{[i.name for i in inputs]} and outputs {[o.name for o in outputs]}")
@@ -84,10 +94,23 @@ def _check_signature(session: ort.InferenceSession, spec: ModelSpec, where: str)
         if lists.type != "tensor(int64)" or list(lists.shape)[1:] != [spec.max_neighbours]:
             raise ModelError(f"{where}: {NEIGHBOURS_NAME!r} is {lists.type} {list(lists.shape)}; expected "
                              f"tensor(int64) [n, {spec.max_neighbours}] (max_neighbours in the card)")
-    for arg, t in ((inputs[0], spec.t_in), (next(o for o in outputs if o.name == OUTPUT_NAME), spec.t_out)):
+    tracks = [(inputs[0], spec.t_in), (next(o for o in outputs if o.name == OUTPUT_NAME), spec.t_out)]
+    if CONTEXT_NAME in names:
+        tracks.append((inputs[1], spec.t_in))
+    for arg, t in tracks:
         shape = list(arg.shape)
         if arg.type != "tensor(float)" or len(shape) != 3 or shape[1:] != [t, 2]:
             raise ModelError(f"{where}: {arg.name!r} is {arg.type} {shape}; expected tensor(float) [n, {t}, 2]")
+
+
+def _open(data: bytes, threads: int, providers: List[Any], where: str) -> ort.InferenceSession:
+    options = session_options(threads)
+    options.log_severity_level = LOG_SEVERITY
+    try:
+        # enable_fallback=0: on failure onnxruntime would print an "EP Error" banner to stdout and retry
+        return ort.InferenceSession(data, options, providers=providers, enable_fallback=0)
+    except Exception as e:  # onnxruntime raises its own exception types for corrupt files; MemoryError
+        raise ModelError(f"{where} is not a loadable ONNX model ({type(e).__name__}: {str(e)[:300]})") from None
 
 
 class Predictor:
@@ -96,7 +119,10 @@ class Predictor:
     ``model``: a bundled model name (``pishgu-edge info`` lists them), a domain name (its default
     model) or a path to an ``.onnx`` file following the contract (input ``positions`` float32
     (n, t_in, 2) absolute, oldest first; output ``future`` float32 (n, t_out, 2) absolute).
-    ``threads``: onnxruntime intra-op threads. ``max_speed``: reject frames whose median speed
+    ``threads``: cores one call may use. Models that take context subjects (the fully connected
+    ones) predict frames of at least ``SPLIT_MIN`` subjects in that many row blocks at once, each a
+    single-threaded onnxruntime run with the rest of the frame as context (the whole frame's result,
+    to float32 rounding); other models get onnxruntime intra-op threads. ``max_speed``: reject frames whose median speed
     exceeds it (units per second; None = the model's domain default, ``float("inf")`` = off); the
     stream restarts single tracks faster than it. ``providers``: onnxruntime execution providers
     (default CPU; ModelError for one this onnxruntime does not have). Every onnxruntime failure, at
@@ -115,21 +141,30 @@ class Predictor:
         where = f"model file {str(path)!r}"
         chosen = _providers(providers)
         data = registry.read_model(path)  # kind and size checked before anything is read
-        options = session_options(threads)
-        options.log_severity_level = LOG_SEVERITY
+        # More threads split a frame into row blocks (one single-threaded run each) where the graph allows it;
+        # otherwise they are onnxruntime's intra-op threads (which gain little on frames this small).
+        session = _open(data, 1, chosen, where)
         try:
-            # enable_fallback=0: on failure onnxruntime would print an "EP Error" banner to stdout and retry
-            session = ort.InferenceSession(data, options, providers=chosen, enable_fallback=0)
             meta = session.get_modelmeta().custom_metadata_map
-        except Exception as e:  # onnxruntime raises its own exception types for corrupt files; MemoryError
+        except Exception as e:
             raise ModelError(f"{where} is not a loadable ONNX model ({type(e).__name__}: {str(e)[:300]})") from None
-        finally:
-            del data
+        self.spec = ModelSpec.from_metadata(meta, where)
+        _check_signature(session, self.spec, where)
+        names = [i.name for i in session.get_inputs()]
+        self._wants_offsets, self._takes_context = OFFSETS_NAME in names, CONTEXT_NAME in names
+        # Models with a radius gain nothing from blocks (each would need its neighbours' rows, and the lists are
+        # built first, on one core): measured 0.8x at 158 subjects, in benchmarks/README.md.
+        splits = threads > 1 and self._takes_context
+        if threads > 1 and not splits:
+            session = _open(data, threads, chosen, where)
+        self._blocks = threads if splits else 1
+        self._pool = ThreadPoolExecutor(threads - 1, "pishgu-block") if splits else None
+        # One session per further block: concurrent runs of one session contend for its allocator.
+        self._block_sessions = [_CheckedSession(_open(data, 1, chosen, where), where) for _ in range(self._blocks - 1)]
+        del data
+        self._no_context = np.zeros((0, self.spec.t_in, 2), np.float32)
         self._raw_session = session
         self._session = _CheckedSession(session, where)
-        self.spec = ModelSpec.from_metadata(meta, where)
-        _check_signature(self._session, self.spec, where)
-        self._wants_offsets = OFFSETS_NAME in [i.name for i in self._session.get_inputs()]
         domain = DOMAINS.get(self.spec.domain)
         kind = domain.subjects if domain is not None else "unknown"
         self.max_speed = MAX_SPEED.get((kind, self.spec.units), float("inf")) if max_speed is None else max_speed
@@ -137,6 +172,13 @@ class Predictor:
             raise ModelError(f"max_speed must be > 0 ({self.spec.units}/s), got {max_speed!r}")
         # The check compares squared travel over the window with this bound.
         self._max_travel_sq = (self.max_speed * (self.spec.t_in - 1) / self.spec.fps) ** 2
+        # _screen's product: per subject, travel x and y over the window, and their negatives.
+        t_in = self.spec.t_in
+        travel = np.zeros((2 * t_in, 4))
+        travel[2 * (t_in - 1), 0] = travel[2 * t_in - 1, 1] = 1.0
+        travel[0, 0] = travel[1, 1] = -1.0
+        travel[:, 2:] = -travel[:, :2]
+        self._travel = (travel.astype(np.float32), travel)
 
     @property
     def session(self) -> ort.InferenceSession:
@@ -150,32 +192,76 @@ class Predictor:
     def __repr__(self) -> str:
         return f"Predictor({self.spec.name!r}, threads={self.threads})"
 
-    def _validate(self, positions: Any, what: str = "positions", single: bool = False) -> np.ndarray:
-        """Checked (n, t_in, 2) copy of `positions` ((t_in, 2) when `single`): float64 if given so, else float32."""
+    def _validate(self, positions: Any, what: Any = "positions", single: bool = False) -> np.ndarray:
+        """Shape- and dtype-checked (n, t_in, 2) array of `positions` ((t_in, 2) when `single`): float64 if
+        given so, else float32. A C-contiguous array of that dtype is used as is (never written to), anything
+        else is converted; `_screen` checks the values."""
         t_in = self.spec.t_in
-        expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
-        try:
-            array = np.asarray(positions)
-        except Exception as e:  # ragged nested lists and the like
-            raise InputError(f"{what} cannot be read as an array ({e}); expected {expected} numbers") from None
+        if type(positions) is np.ndarray:  # the usual case: no conversion, no try
+            array = positions
+        else:
+            expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
+            try:
+                array = np.asarray(positions)
+            except Exception as e:  # ragged nested lists and the like
+                raise InputError(f"{what} cannot be read as an array ({e}); expected {expected} numbers") from None
         if array.dtype.kind not in "iuf":
             raise InputError(f"{what} has dtype {array.dtype}; expected real numbers (float32 ideally)")
         if single:
             array = array[None]
         if array.ndim != 3 or array.shape[1:] != (t_in, 2):
+            expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
             raise InputError(f"{what} has shape {array.shape[1:] if single else array.shape}; expected {expected}: "
                              f"the last {t_in} positions at {self.spec.fps:g} Hz, oldest first")
         # float64 stays float64 (a large origin keeps its precision until _feed subtracts it); the rest is float32.
         dtype = np.float64 if array.dtype == np.float64 else np.float32
-        with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf, caught below
-            out = np.ascontiguousarray(array, dtype=dtype)  # the caller's array is never changed
-            finite = np.isfinite(out.astype(np.float32, copy=False))
-        if not finite.all():  # one pass; the details only on failure
-            bad = np.flatnonzero(~finite.all(axis=(1, 2)))
-            raise InputError(f"{what} holds NaN/inf (or values beyond float32)"
-                             + ("" if single else f" for subject(s) at index {bad[:10].tolist()}"
-                                + ("..." if len(bad) > 10 else "")))
-        return out
+        if array.dtype == dtype and array.flags.c_contiguous:
+            return array
+        with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf, caught by _screen
+            return np.ascontiguousarray(array, dtype=dtype)
+
+    def _screen(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None, what: str = "positions") -> None:
+        """InputError for NaN/inf (or values beyond float32) and for an implausible median speed.
+
+        A frame of more than SMALL_FRAME subjects costs two reductions and one small product: the largest
+        magnitude in the frame (NaN propagates through it, so it is also the finiteness test), then per
+        subject the travel over the window (x, y and their negatives, so that one maximum bounds the
+        fastest subject). Only a frame failing either test takes the exact checks (`_check_finite`,
+        `_check_speed`).
+        """
+        n = frame.shape[0]
+        if not n:
+            return
+        flat = frame.reshape(n, -1)
+        if n <= SMALL_FRAME and frame.dtype == np.float32:  # a few tracks: plain floats beat numpy's call costs
+            fastest = 0.0
+            for row in flat.tolist():
+                if not math.isfinite(sum(row)):  # a float64 sum of float32 values: only NaN/inf make it non-finite
+                    self._check_finite(frame, ids, what)
+                dx, dy = row[-2] - row[0], row[-1] - row[1]
+                fastest = max(fastest, dx * dx + dy * dy)
+            if fastest > self._max_travel_sq:
+                self._check_speed(frame, ids)
+            return
+        largest = float(np.maximum.reduce(np.abs(flat), axis=None))
+        if not largest <= FLOAT32_MAX:  # NaN, inf, or beyond float32
+            self._check_finite(frame, ids, what)
+        if largest > 1e18 or 2.0 * float(np.maximum.reduce(flat @ self._travel[frame.dtype.itemsize == 8],
+                                                           axis=None)) ** 2 > self._max_travel_sq:
+            self._check_speed(frame, ids)
+
+    def _check_finite(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]], what: str) -> None:
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite = np.isfinite(frame.astype(np.float32, copy=False)).all(axis=(1, 2))
+        if finite.all():
+            return
+        bad = np.flatnonzero(~finite)
+        more = "..." if len(bad) > 10 else ""
+        if ids is not None:
+            names = ", ".join(f"{what}[{_show(ids[i])}]" for i in bad[:10])
+            raise InputError(f"{names}{more} {'holds' if len(bad) == 1 else 'hold'} NaN/inf (or values beyond float32)")
+        raise InputError(f"{what} holds NaN/inf (or values beyond float32) for subject(s) at index "
+                         f"{bad[:10].tolist()}{more}")
 
     def _check_speed(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None) -> None:
         """InputError when the frame's median speed (a true median: the mean of the middle two for even n)
@@ -183,8 +269,9 @@ class Predictor:
         n = frame.shape[0]
         if not n or self._max_travel_sq == np.inf:
             return
-        travel = frame[:, -1] - frame[:, 0]
-        travel_sq = travel[:, 0] * travel[:, 0] + travel[:, 1] * travel[:, 1]
+        with np.errstate(over="ignore"):  # absurd magnitudes give inf travel, which fails the test below
+            travel = frame[:, -1] - frame[:, 0]
+            travel_sq = travel[:, 0] * travel[:, 0] + travel[:, 1] * travel[:, 1]
         if float(travel_sq.max()) <= self._max_travel_sq:  # nobody too fast (the usual case): no median needed
             return
         per_second = self.spec.fps / (self.spec.t_in - 1)
@@ -201,18 +288,19 @@ class Predictor:
                              "check")
 
     def _origin(self, positions: np.ndarray) -> Optional[np.ndarray]:
-        """What a frame is shifted by (float64, added back to the output); None where the model needs the input as is.
+        """What a frame is shifted by (added back to the output); None where the model needs the input as is.
 
         Models with a radius see only relative coordinates: each track is shifted by its own last position.
-        Other translation-invariant models: the whole frame by one origin. Either way the shift happens in
-        float64 before the float32 cast, so large coordinates (UTM, say) keep their precision.
+        Other translation-invariant models: the whole frame by one origin. The shift happens in the input's
+        own precision (float64 input stays float64 until after it), so large coordinates (UTM, say) keep
+        theirs; a float32 difference of float32 values is the float64 one rounded once, so nothing is lost.
         """
         if not len(positions):
             return None
         if self.spec.neighbour_radius > 0:
-            return positions[:, -1:].astype(np.float64)  # (n, 1, 2)
+            return positions[:, -1:]  # (n, 1, 2)
         if self.spec.translation_invariant:
-            return positions[:, -1].mean(0, dtype=np.float64)
+            return positions[:, -1].mean(0, dtype=np.float64).astype(positions.dtype)
         return None
 
     def _feed(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None):
@@ -220,6 +308,8 @@ class Predictor:
         spec = self.spec
         origin = self._origin(positions)
         feed = {INPUT_NAME: (positions if origin is None else positions - origin).astype(np.float32, copy=False)}
+        if self._takes_context:
+            feed[CONTEXT_NAME] = self._no_context
         if spec.neighbour_radius > 0:  # neighbours from the caller's own precision
             last = positions[:, -1]
             lists = neighbour_lists(last, spec.neighbour_radius, spec.max_neighbours, frame_index)
@@ -231,7 +321,7 @@ class Predictor:
     def session_inputs(self, positions: Any) -> Dict[str, np.ndarray]:
         """What `predict` feeds the onnxruntime session for one frame (for timing the raw call; the session's
         output plus each subject's last position, for models with a radius, is `predict`'s result)."""
-        return self._feed(self._validate(positions))[0]
+        return self._feed(self._prepare(positions)[0])[0]
 
     def _infer(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None) -> np.ndarray:
         """One onnxruntime call on validated positions (frames tagged by `frame_index` for models with a radius)."""
@@ -239,18 +329,46 @@ class Predictor:
         if positions.shape[0] == 0:
             return np.zeros((0, spec.t_out, 2), positions.dtype)
         feed, origin = self._feed(positions, frame_index)
-        future = self._session.run([OUTPUT_NAME], feed)[0]
+        if self._blocks > 1 and len(positions) >= SPLIT_MIN:
+            future = self._run_blocks(feed)
+        else:
+            future = self._session.run([OUTPUT_NAME], feed)[0]
         if not np.isfinite(future).all():
             raise ModelError(f"model file {str(self.path)!r} returned non-finite output for this frame; are the "
                              f"positions in the model's units ({spec.units}) and of a sane magnitude?")
-        if origin is None:
-            return future.astype(positions.dtype, copy=False)
-        return future.astype(positions.dtype) + origin.astype(positions.dtype)
+        if positions.dtype != future.dtype:
+            future = future.astype(positions.dtype)
+        if origin is not None:
+            future += origin  # the output is ours: shifted back in place
+        return future
+
+    def _block_feeds(self, feed: Dict[str, np.ndarray]):
+        """One frame's session inputs as `self._blocks` row blocks, [(rows of the frame, the block's inputs)], each
+        with the rest of the frame as its context subjects, so that every GIN sum still sees the whole frame."""
+        positions = feed[INPUT_NAME]
+        bounds = _block_bounds(len(positions), self._blocks)
+        return [(slice(lo, hi), {INPUT_NAME: positions[lo:hi],
+                                 CONTEXT_NAME: np.concatenate([positions[:lo], positions[hi:]])})
+                for lo, hi in zip(bounds, bounds[1:])]
+
+    def _run_blocks(self, feed: Dict[str, np.ndarray]) -> np.ndarray:
+        """One frame on `self._blocks` threads: the first block on the calling thread, the others on the pool."""
+        blocks = self._block_feeds(feed)
+        pending = [self._pool.submit(session.run, [OUTPUT_NAME], block)
+                   for session, (_, block) in zip(self._block_sessions, blocks[1:])]
+        try:
+            first = self._session.run([OUTPUT_NAME], blocks[0][1])[0]
+        finally:  # every block finishes (or fails) before this call returns
+            errors = [p.exception() for p in pending]
+        for error in errors:
+            if error is not None:
+                raise error
+        return np.concatenate([first] + [p.result()[0] for p in pending])
 
     def _prepare(self, positions: Any, where: str = ""):
-        """Validated, speed-checked (n, t_in, 2) array of one frame, and its track ids (None for an array);
+        """Validated, screened (n, t_in, 2) array of one frame, and its track ids (None for an array);
         `where` prefixes every message (which frame of several)."""
-        if isinstance(positions, Mapping):
+        if type(positions) is not np.ndarray and isinstance(positions, Mapping):
             ids = list(positions)
             # labels formatted only for an error message (a key's __repr__ may fail, and costs time)
             arrays = [self._validate(positions[i], _Label(i, where), single=True) for i in ids]
@@ -258,9 +376,9 @@ class Predictor:
         else:
             ids, frame = None, self._validate(positions, f"{where}positions")
         try:
-            self._check_speed(frame, ids)
+            self._screen(frame, ids, f"{where}positions")
         except InputError as e:
-            if not where:
+            if not where or str(e).startswith(where):
                 raise
             raise InputError(f"{where}{e}") from None
         return frame, ids
@@ -309,6 +427,16 @@ class Predictor:
         whose detections imply more is restarted, the others are predicted as usual."""
         options.setdefault("max_speed", self.max_speed)
         return TrackStream(self.predict, self.spec.t_in, self.spec.t_out, self.spec.fps, **options)
+
+
+def _block_bounds(n: int, k: int) -> List[int]:
+    """Row bounds of k blocks of a frame of n: the calling thread's first block BLOCK_LEAD rows longer per other
+    block, since the pool's threads start that much later (their wake-up); a rule of n and k alone, so that a
+    frame is always split alike (the blocks' sums run in a fixed order: the same input, the same output)."""
+    lead = min(BLOCK_LEAD * (k - 1), n // 2)
+    first = (n + lead) // k
+    rest = [first + (n - first) * b // (k - 1) for b in range(k)]
+    return [0] + rest
 
 
 class _Label:

@@ -113,3 +113,27 @@ def test_a_subject_beyond_the_radius_changes_no_prediction(interaction):
         moved = model(torch.cat([x, near]))[:6]
     assert (together - alone).abs().max() < 1e-9
     assert (moved - alone).abs().max() > 1e-7  # float64 rounding is ~1e-15
+
+
+@pytest.mark.parametrize("config", [PishguConfig.paper(8, 12), PishguConfig.paper(15, 25),
+                                    PishguConfig(frame="heading", output_activation=True)])
+def test_context_subjects_give_the_whole_frames_prediction_in_parts(config):
+    torch.manual_seed(0)
+    model = Pishgu(config).eval()
+    x = torch.from_numpy(np.cumsum(np.random.default_rng(1).normal(0, 0.5, (11, config.t_in, 2)), 1).astype(np.float32))
+    with torch.no_grad():
+        model.conv1.nn2.l1.weight.mul_(20.0)  # an untrained GIN barely looks at the others: make it
+        whole = model(x)
+        parts = torch.cat([model(x[:4], context=x[4:]), model(x[4:], context=x[:4])])
+        alone = model(x[:4])
+    assert torch.allclose(parts, whole, atol=1e-5)
+    assert not torch.allclose(alone, whole[:4], atol=1e-4)  # the context is what makes the difference
+    assert config.takes_context
+
+
+def test_context_needs_the_fully_connected_gin():
+    model = Pishgu(PishguConfig.edge(8, 12, neighbour_radius=5.0)).eval()
+    assert not model.config.takes_context and not PishguConfig.edge(8, 12, interaction=8).takes_context
+    x = torch.zeros(3, 8, 2)
+    with pytest.raises(ValueError, match="context"):
+        model(x, context=x)

@@ -75,3 +75,23 @@ def test_huge_and_far_coordinates_do_not_overflow():
 @pytest.mark.parametrize("n", [0, 1])
 def test_no_neighbours_for_tiny_frames(n):
     assert (neighbour_lists(np.zeros((n, 2)), 5.0, 3) == -1).all()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_float32_never_decides_the_radius_or_a_near_tie(seed):
+    """The dense path works in float32 but must give float64's answer where float32 cannot tell."""
+    rng = np.random.default_rng(seed)
+    xy = 1000.0 + rng.uniform(-500, 500, (150, 2))  # wide and off the origin: coarse float32 distances
+    radius, k = 10.0, 2
+    direction = rng.normal(size=2)
+    direction /= np.linalg.norm(direction)
+    for i, (inside, outside, near, nearer) in enumerate([(0, 1, 2, 3), (10, 11, 12, 13)]):
+        o = xy[inside]
+        xy[outside] = o + direction * radius * (1 + 1e-7)  # just outside R
+        xy[near] = o - direction * radius * (1 - 1e-7)  # just inside R
+        xy[nearer] = o + np.array([-direction[1], direction[0]]) * radius * (1 - 2e-7)  # nearer by 1e-7 R
+        xy[20 + i] = o + direction[::-1] * 3.0  # the nearest, at 3 m
+    lists = neighbour_lists(xy, radius, k)
+    want = brute_force(xy, radius, k, np.zeros(len(xy), int))
+    assert as_sets(lists) == want
+    assert as_sets(lists)[0] == {20, 3} and as_sets(lists)[10] == {21, 13}

@@ -60,6 +60,9 @@ def test_export_matches_torch_for_every_n(tmp_path, config):
     if config.neighbour_radius:
         assert [d.dim_param or d.dim_value for d in lists[0].type.tensor_type.shape.dim] == \
             ["n", config.max_neighbours]
+    elif config.takes_context:  # further subjects of the frame, seen by the GIN sum, not predicted
+        assert [(i.name, [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]) for i in lists] == \
+            [("context", ["m", config.t_in, 2])]
     else:
         assert not lists
     assert [d.dim_param or d.dim_value for d in out.type.tensor_type.shape.dim] == ["n", config.t_out, 2]

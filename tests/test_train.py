@@ -19,6 +19,7 @@ ort = pytest.importorskip("onnxruntime")
 from export import train  # noqa: E402
 from export.data import Augment, SceneBatcher, full_batch  # noqa: E402
 from export.model import PishguConfig  # noqa: E402
+from export.onnx_export import graph_inputs  # noqa: E402
 from pishgu_edge.card import ModelSpec  # noqa: E402
 from pishgu_edge.datasets import Windows  # noqa: E402
 from pishgu_edge.domains import get_domain  # noqa: E402
@@ -131,7 +132,7 @@ def test_fit_learns_exports_and_scores(trained, synth_sets, tmp_path):
     assert card.metrics["val"]["ade"] == pytest.approx(trained.best_val["ade"], rel=1e-4)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     sc = synth_sets["test"].get_scene(0)
-    got = sess.run(None, {"positions": sc.obs})[0]
+    got = sess.run(None, graph_inputs(trained.model.config, sc.obs))[0]
     with torch.no_grad():
         want = trained.model(torch.from_numpy(sc.obs)).numpy()
     assert np.allclose(got, want, atol=1e-4)
