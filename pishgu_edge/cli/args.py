@@ -28,7 +28,8 @@ def positive_float(text: str) -> float:
 def add_threads(parser: argparse.ArgumentParser) -> None:
     """The ``--threads N`` option of every subcommand that runs a model (a usage error unless N >= 1)."""
     parser.add_argument("--threads", type=positive_int, default=1, metavar="N",
-                        help="onnxruntime intra-op threads (default 1)")
+                        help="cores one prediction may use (default 1): row blocks of large frames on fully "
+                             "connected models, onnxruntime intra-op threads otherwise")
 
 
 def speed(text: str) -> float:

@@ -234,7 +234,7 @@ def _print(res: Dict[str, Any], domain: Domain) -> None:
         f"pishgu-edge bench: model {res['model']} (domain {res['domain']}, {res['t_in']} -> {res['t_out']} steps)",
         f"  frames: {res['frames']} timed, subjects per frame {how}: mean {res['subjects_per_frame']:.1f}, "
         f"min {res['subjects_min']}, max {res['subjects_max']}",
-        f"  onnxruntime {res['onnxruntime']}, {res['provider']}, {res['threads']} intra-op thread(s); "
+        f"  onnxruntime {res['onnxruntime']}, {res['provider']}, {res['threads']} thread(s); "
         f"CPU {res['cpu']} ({res['cpu_count']} logical)",
         f"  frame latency ms: p50 {fm['p50']:.3f}  p90 {fm['p90']:.3f}  p99 {fm['p99']:.3f}  mean {fm['mean']:.3f}"
         f"  (raw session p50 {sm['p50']:.3f}; calling thread's CPU time p50 {res['frame_cpu_ms']['p50']:.3f})",
