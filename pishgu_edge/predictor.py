@@ -24,7 +24,7 @@ SMALL_FRAME = 4  # up to this many subjects, _screen checks them in plain Python
 # With threads > 1, frames of at least this many subjects are predicted in row blocks, one per thread
 # (benchmarks/floor.py: below it one call on one core is as fast).
 SPLIT_MIN = 128
-BLOCK_LEAD = 12  # rows: about a pool thread's wake-up latency (~60 us measured here) of one frame's rows
+BLOCK_LEAD = 16  # rows of a 158-subject frame: about a pool thread's wake-up latency here (~65 us), measured best of 0-32
 
 
 def _providers(providers: Any) -> List[Any]:
