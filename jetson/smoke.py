@@ -6,7 +6,9 @@ apart from the package under test.
     smoke.py make-input IN.npy              deterministic (n, 8, 2) float32 positions, no RNG
     smoke.py predict IN.npy OUT.npz [--model NAME]
                                             Predictor(NAME).predict on every batch size in
-                                            BATCHES; checks shape (n, 12, 2) and finiteness
+                                            BATCHES; checks shape (n, 12, 2) and finiteness; and
+                                            a BLOCKS_N frame with threads=2 (row blocks, each
+                                            with the rest as context) against one call
     smoke.py compare REF.npz OTHER.npz [--atol A] [--rtol R]
                                             element-wise agreement of two predict outputs
 
@@ -20,7 +22,8 @@ import numpy as np
 
 T_IN, T_OUT = 8, 12
 BATCHES = (1, 6)  # a lone pedestrian, and a small crowd (the graph has edges)
-N_MAX = max(BATCHES)
+BLOCKS_N = 160  # large enough for Predictor(threads=2) to split the frame into row blocks
+N_MAX = BLOCKS_N
 DEFAULT_MODEL = "eth-paper"
 
 
@@ -34,7 +37,7 @@ def make_input(n=N_MAX):
     t = np.arange(T_IN, dtype=np.float64) * 0.4
     out = np.empty((n, T_IN, 2), dtype=np.float64)
     for i in range(n):
-        speed = 0.8 + 0.15 * i
+        speed = 0.8 + 0.15 * (i % 10)
         heading = 0.7 * i
         turn = 0.08 * ((-1) ** i)  # rad/s
         ang = heading + turn * t
@@ -76,6 +79,13 @@ def predict(inp, out, model):
         print("PASS %s: shape %s, finite, dtype %s (first step %.2f from last observed)"
               % (tag, y.shape, y.dtype, gap))
         res["n%d" % n] = y
+    whole, blocks = p.predict(x[:BLOCKS_N]), Predictor(model, threads=2).predict(x[:BLOCKS_N])
+    tag = "%s predict n=%d threads=2 on %s" % (model, BLOCKS_N, platform.machine())
+    diff = float(np.max(np.abs(blocks - whole)))
+    if blocks.shape != whole.shape or diff > 1e-5 * max(1.0, float(np.max(np.abs(whole)))):
+        _fail("%s: differs from one call by %.3g" % (tag, diff))
+    print("PASS %s: equals one call (max difference %.3g)" % (tag, diff))
+    res["n%d" % BLOCKS_N], res["n%d_threads2" % BLOCKS_N] = whole, blocks
     np.savez(out, **res)
 
 

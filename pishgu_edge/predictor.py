@@ -24,7 +24,9 @@ SMALL_FRAME = 4  # up to this many subjects, _screen checks them in plain Python
 # With threads > 1, frames of at least this many subjects are predicted in row blocks, one per thread
 # (benchmarks/floor.py: below it one call on one core is as fast).
 SPLIT_MIN = 128
-BLOCK_LEAD = 16  # rows of a 158-subject frame: about a pool thread's wake-up latency here (~65 us), measured best of 0-32
+# Rows the calling thread's first block leads by: about a pool thread's wake-up latency here (~65 us) at 158
+# subjects, the best of 0 to 32 measured.
+BLOCK_LEAD = 16
 
 
 def _providers(providers: Any) -> List[Any]:

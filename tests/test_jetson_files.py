@@ -106,5 +106,5 @@ def test_smoke_script_is_python38_and_deterministic():
     smoke = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(smoke)
     a, b = smoke.make_input(), smoke.make_input()
-    assert a.shape == (max(smoke.BATCHES), 8, 2) and str(a.dtype) == "float32"
+    assert a.shape == (smoke.N_MAX, 8, 2) and smoke.N_MAX >= max(smoke.BATCHES) and str(a.dtype) == "float32"
     assert (a == b).all()
