@@ -1,13 +1,14 @@
 """Frames per second: many frames per `Predictor.predict_frames` call against one `predict` call per frame.
 
-    python benchmarks/throughput.py [--model eth] [--subjects 8] [--calls 1 8 64 512] [--json out.json]
+    python benchmarks/throughput.py [--model eth] [--subjects 8] [--calls 1 8 64 512] [--threads 1] [--json out.json]
 
-ETH-sized frames (8 pedestrians each, `pishgu_edge.timing.synthetic_frames`), one process, one
-onnxruntime thread. For each count k of frames, `predict_frames(k frames)` and k `predict` calls on
-the same frames are timed in interleaved rounds (`pishgu_edge.timing.interleaved`: a short burst of
-each per round, so that machine noise hits both alike); the figures are medians over rounds, the
-ratio the median of per-round ratios. CPU: the calling thread's CPU time (what other processes on a
-shared machine do not inflate).
+ETH-sized frames (8 pedestrians each, `pishgu_edge.timing.synthetic_frames`), one process,
+`Predictor(threads=)` (default 1; with more, a fully connected model deals the frames of one
+predict_frames call round the threads). For each count k of frames, `predict_frames(k frames)` and k
+`predict` calls on the same frames are timed in interleaved rounds (`pishgu_edge.timing.interleaved`:
+a short burst of each per round, so that machine noise hits both alike); the figures are medians over
+rounds, the ratio the median of per-round ratios. CPU: the calling thread's CPU time (what other
+processes on a shared machine do not inflate).
 """
 from __future__ import annotations
 
@@ -25,12 +26,12 @@ COUNTS = (1, 8, 64, 512)
 
 
 def measure(model: str = "eth", subjects: int = 8, counts=COUNTS, rounds: int = 7, budget_s: float = 0.05,
-            seed: int = 0) -> dict:
+            seed: int = 0, threads: int = 1) -> dict:
     from pishgu_edge import Predictor
     from pishgu_edge.domains import model_domain
     from pishgu_edge.timing import cpu_model, interleaved, synthetic_frames, time_calls
 
-    predictor = Predictor(model, threads=1)
+    predictor = Predictor(model, threads=threads)
     frames = synthetic_frames(model_domain(predictor.spec), [subjects] * max(counts), np.random.default_rng(seed))
     rows = []
     for k in counts:
@@ -51,15 +52,15 @@ def measure(model: str = "eth", subjects: int = 8, counts=COUNTS, rounds: int = 
             "predict_loop_cpu_fps": k / float(np.median(t["loop"].cpu)),
             "ratio": float(np.median(ratio)),
         })
-    return {"model": predictor.spec.name, "subjects": subjects, "threads": 1, "rounds": rounds,
+    return {"model": predictor.spec.name, "subjects": subjects, "threads": threads, "rounds": rounds,
             "neighbour_radius": predictor.spec.neighbour_radius, "cpu": cpu_model(), "rows": rows}
 
 
 def markdown(res: dict) -> str:
     one_call = "one onnxruntime call per predict_frames" if res["neighbour_radius"] > 0 else \
         "this model has no locality radius: predict_frames runs one onnxruntime call per frame"
-    lines = [f"Model {res['model']}, {res['subjects']} subjects per frame, 1 thread, medians of {res['rounds']} "
-             f"interleaved rounds; {one_call}. CPU: the calling thread's CPU time.", "",
+    lines = [f"Model {res['model']}, {res['subjects']} subjects per frame, {res['threads']} thread(s), medians of "
+             f"{res['rounds']} interleaved rounds; {one_call}. CPU: the calling thread's CPU time.", "",
              "| frames per call | predict_frames frames/s | one predict per frame, frames/s | ratio "
              "| CPU frames/s (frames / loop) |", "|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
@@ -75,9 +76,10 @@ def main(argv=None) -> int:
     parser.add_argument("--calls", type=int, nargs="+", default=list(COUNTS), metavar="K",
                         help="frames per predict_frames call (default 1 8 64 512)")
     parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results as JSON ('-': stdout)")
     args = parser.parse_args(argv)
-    res = measure(args.model, args.subjects, args.calls, args.rounds)
+    res = measure(args.model, args.subjects, args.calls, args.rounds, threads=args.threads)
     print(markdown(res))
     if args.json is not None:
         text = json.dumps(res, indent=2) + "\n"

@@ -325,16 +325,18 @@ class Predictor:
         output plus each subject's last position, for models with a radius, is `predict`'s result)."""
         return self._feed(self._prepare(positions)[0])[0]
 
-    def _infer(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None) -> np.ndarray:
-        """One onnxruntime call on validated positions (frames tagged by `frame_index` for models with a radius)."""
+    def _infer(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None,
+               session: Optional[_CheckedSession] = None) -> np.ndarray:
+        """One onnxruntime call on validated positions (frames tagged by `frame_index` for models with a radius), or
+        one call per row block; on `session` (one call, no blocks) where given."""
         spec = self.spec
         if positions.shape[0] == 0:
             return np.zeros((0, spec.t_out, 2), positions.dtype)
         feed, origin = self._feed(positions, frame_index)
-        if self._blocks > 1 and len(positions) >= SPLIT_MIN:
+        if session is None and self._blocks > 1 and len(positions) >= SPLIT_MIN:
             future = self._run_blocks(feed)
         else:
-            future = self._session.run([OUTPUT_NAME], feed)[0]
+            future = (session or self._session).run([OUTPUT_NAME], feed)[0]
         if not np.isfinite(future).all():
             raise ModelError(f"model file {str(self.path)!r} returned non-finite output for this frame; are the "
                              f"positions in the model's units ({spec.units}) and of a sane magnitude?")
@@ -412,9 +414,32 @@ class Predictor:
         arrays = [frame for frame, _ in prepared]
         if self.spec.neighbour_radius > 0:  # neighbour lists never cross frames: one call for all
             futures = self._run_frames(arrays)
-        else:  # the whole call is one fully connected graph: one call per frame
-            futures = [self._infer(array) for array in arrays]
+        else:  # a fully connected graph per frame: one call per frame
+            futures = self._infer_each(arrays)
         return [self._by_id(future, ids) for future, (_, ids) in zip(futures, prepared)]
+
+    def _infer_each(self, arrays: List[np.ndarray]) -> List[np.ndarray]:
+        """One call per frame; with threads > 1 the frames are dealt round the threads, each thread with its own
+        session, every frame predicted whole (so exactly as one thread predicts it)."""
+        if self._pool is None or len(arrays) < 2:
+            return [self._infer(array) for array in arrays]
+        k = self._blocks
+
+        def frames_of(b: int, session: _CheckedSession) -> List[np.ndarray]:
+            return [self._infer(array, session=session) for array in arrays[b::k]]
+
+        pending = [self._pool.submit(frames_of, b, session) for b, session in enumerate(self._block_sessions, 1)]
+        try:
+            first = frames_of(0, self._session)
+        finally:  # every thread finishes (or fails) before this call returns
+            errors = [p.exception() for p in pending]
+        for error in errors:
+            if error is not None:
+                raise error
+        out: List[np.ndarray] = [None] * len(arrays)  # type: ignore[list-item]
+        for b, part in enumerate([first] + [p.result() for p in pending]):
+            out[b::k] = part
+        return out
 
     def _run_frames(self, prepared: List[np.ndarray]) -> List[np.ndarray]:
         sizes = np.array([len(a) for a in prepared])

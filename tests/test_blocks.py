@@ -155,3 +155,23 @@ def test_small_frame_limit_is_what_the_screen_uses(monkeypatch):
     x[0, 2, 0] = np.nan
     with pytest.raises(InputError, match="NaN"):
         p.predict(x)
+
+
+def test_predict_frames_deals_frames_round_the_threads(ngsim, monkeypatch):
+    frames = [_frame(ngsim[1], n, n) for n in (3, 40, 0, 17, 200, 1)]
+    want = ngsim[1].predict_frames(frames)
+    for threads in (2, 3):
+        got = ngsim[threads].predict_frames(frames)
+        assert len(got) == len(want)
+        for a, b, n in zip(got, want, (3, 40, 0, 17, 200, 1)):
+            assert a.shape == (n, 25, 2) and np.array_equal(a, b)  # each frame whole, on one session: exactly
+    tracks = [{f"car{i}": row for i, row in enumerate(frame)} for frame in frames[:3]]
+    by_id = ngsim[2].predict_frames(tracks)
+    assert list(by_id[1]) == [f"car{i}" for i in range(40)] and np.array_equal(by_id[1]["car7"], want[1][7])
+
+    def broken(*args):
+        raise ModelError("thread failed")
+
+    monkeypatch.setattr(ngsim[2]._block_sessions[0], "run", broken)
+    with pytest.raises(ModelError, match="thread failed"):
+        ngsim[2].predict_frames(frames)
