@@ -443,7 +443,8 @@ def test_a_replica_killed_under_load_is_replaced(cluster, predictor, frames):
     assert result.latency.max() < TIMEOUT + 1.0  # nothing hangs
     check_answers(result, predictor, frames)
     for _, status, error in failed:  # a clear error: an HTTP error with a text, or the connection's own
-        assert status in (0, 500, 502, 503, 504) and error
+        # (408: the proxy's own request timeout, seen once while the machine was loaded during the fail-over)
+        assert status in (0, 408, 500, 502, 503, 504) and error
     assert len(failed) <= 2 * CAMERAS  # at most the requests in flight around the kill, and a few more
     later = result.status[result.sent > events["replaced"] + 1.0]
     assert len(later) > 0 and (later == 200).all()
