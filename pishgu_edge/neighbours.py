@@ -128,10 +128,12 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
         return out
     frame = None if frame_index is None else np.asarray(frame_index, np.int64).reshape(n)
     r2 = float(radius) ** 2
-    if n <= min(DENSE_MAX, 256):  # the dense keys hold the neighbour's index in 8 bits
-        _dense_lists(xy, frame, r2, k, out)
+    sizes = None if frame is None else np.bincount(frame - frame.min())
+    # all pairs of the frame, unless it is several frames whose own pairs are far fewer (predict_frames)
+    if n <= min(DENSE_MAX, 256) and (sizes is None or 2 * int(np.square(sizes).sum()) > n * n):
+        _dense_lists(xy, frame, r2, k, out)  # the dense keys hold the neighbour's index in 8 bits
         return out
-    if frame is not None and np.bincount(frame - frame.min()).max() <= DENSE_MAX:
+    if sizes is not None and sizes.max() <= DENSE_MAX:
         i, j, d2 = _frame_pairs(xy, frame, r2)  # many small frames (predict_frames): all pairs within each
     else:
         i, j, d2 = _grid_pairs(xy, np.zeros(n, np.int64) if frame is None else frame, float(radius))

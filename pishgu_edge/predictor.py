@@ -124,7 +124,9 @@ class Predictor:
     ``threads``: cores one call may use. Models that take context subjects (the fully connected
     ones) predict frames of at least ``SPLIT_MIN`` subjects in that many row blocks at once, each a
     single-threaded onnxruntime run with the rest of the frame as context (the whole frame's result,
-    to float32 rounding); other models get onnxruntime intra-op threads. ``max_speed``: reject frames whose median speed
+    to float32 rounding), and ``predict_frames`` deals its frames round the threads; models with a
+    radius use the threads in ``predict_frames`` only (groups of frames), a single frame runs on one
+    core; other models get onnxruntime intra-op threads. ``max_speed``: reject frames whose median speed
     exceeds it (units per second; None = the model's domain default, ``float("inf")`` = off); the
     stream restarts single tracks faster than it. ``providers``: onnxruntime execution providers
     (default CPU; ModelError for one this onnxruntime does not have). Every onnxruntime failure, at
@@ -154,9 +156,10 @@ class Predictor:
         _check_signature(session, self.spec, where)
         names = [i.name for i in session.get_inputs()]
         self._wants_offsets, self._takes_context = OFFSETS_NAME in names, CONTEXT_NAME in names
-        # Models with a radius gain nothing from blocks (each would need its neighbours' rows, and the lists are
-        # built first, on one core): measured 0.8x at 158 subjects, in benchmarks/README.md.
-        splits = threads > 1 and self._takes_context
+        # Fully connected models split a frame into row blocks; models with a radius split only predict_frames,
+        # by frames (a frame in blocks would need its neighbours' rows, and its lists are built first, on one core:
+        # 0.8x at 158 subjects; their onnxruntime intra-op threads: 0.95-1.05x). Other models: intra-op threads.
+        splits = threads > 1 and (self._takes_context or self.spec.neighbour_radius > 0)
         if threads > 1 and not splits:
             session = _open(data, threads, chosen, where)
         self._blocks = threads if splits else 1
@@ -333,8 +336,11 @@ class Predictor:
         if positions.shape[0] == 0:
             return np.zeros((0, spec.t_out, 2), positions.dtype)
         feed, origin = self._feed(positions, frame_index)
-        if session is None and self._blocks > 1 and len(positions) >= SPLIT_MIN:
-            future = self._run_blocks(feed)
+        blocks = None
+        if session is None and self._pool is not None and len(positions) >= SPLIT_MIN:
+            blocks = self._block_feeds(feed) if self._takes_context else self._frame_blocks(feed, frame_index)
+        if blocks:
+            future = self._run_blocks(blocks)
         else:
             future = (session or self._session).run([OUTPUT_NAME], feed)[0]
         if not np.isfinite(future).all():
@@ -346,22 +352,36 @@ class Predictor:
             future += origin  # the output is ours: shifted back in place
         return future
 
-    def _block_feeds(self, feed: Dict[str, np.ndarray]):
-        """One frame's session inputs as `self._blocks` row blocks, [(rows of the frame, the block's inputs)], each
-        with the rest of the frame as its context subjects, so that every GIN sum still sees the whole frame."""
+    def _block_feeds(self, feed: Dict[str, np.ndarray]) -> List[Dict[str, np.ndarray]]:
+        """One frame's session inputs as `self._blocks` consecutive row blocks, each with the rest of the frame as its
+        context subjects, so that every GIN sum still sees the whole frame."""
         positions = feed[INPUT_NAME]
         bounds = _block_bounds(len(positions), self._blocks)
-        return [(slice(lo, hi), {INPUT_NAME: positions[lo:hi],
-                                 CONTEXT_NAME: np.concatenate([positions[:lo], positions[hi:]])})
+        return [{INPUT_NAME: positions[lo:hi], CONTEXT_NAME: np.concatenate([positions[:lo], positions[hi:]])}
                 for lo, hi in zip(bounds, bounds[1:])]
 
-    def _run_blocks(self, feed: Dict[str, np.ndarray]) -> np.ndarray:
-        """One frame on `self._blocks` threads: the first block on the calling thread, the others on the pool."""
-        blocks = self._block_feeds(feed)
+    def _frame_blocks(self, feed: Dict[str, np.ndarray],
+                      frame_index: Optional[np.ndarray]) -> Optional[List[Dict[str, np.ndarray]]]:
+        """Many frames' inputs (a model with a radius, frames in order) as groups of consecutive whole frames, about
+        equal in rows: a neighbour list never leaves its frame, so each group is complete with its own rows."""
+        if frame_index is None or len(frame_index) < 2 or (np.diff(frame_index) < 0).any():
+            return None
+        starts = np.flatnonzero(np.diff(frame_index)) + 1  # where a frame begins
+        if not len(starts):
+            return None
+        n, k = len(frame_index), self._blocks
+        cuts = np.unique(starts[np.minimum(np.searchsorted(starts, n * np.arange(1, k) / k), len(starts) - 1)])
+        bounds = [0, *cuts.tolist(), n]
+        return [{name: np.where(value[lo:hi] >= 0, value[lo:hi] - lo, -1) if name == NEIGHBOURS_NAME else value[lo:hi]
+                 for name, value in feed.items()} for lo, hi in zip(bounds, bounds[1:])]
+
+    def _run_blocks(self, blocks: List[Dict[str, np.ndarray]]) -> np.ndarray:
+        """Consecutive row blocks of one call at once: the first on the calling thread, the others on the pool, each
+        on its own session; their outputs in order."""
         pending = [self._pool.submit(session.run, [OUTPUT_NAME], block)
-                   for session, (_, block) in zip(self._block_sessions, blocks[1:])]
+                   for session, block in zip(self._block_sessions, blocks[1:])]
         try:
-            first = self._session.run([OUTPUT_NAME], blocks[0][1])[0]
+            first = self._session.run([OUTPUT_NAME], blocks[0])[0]
         finally:  # every block finishes (or fails) before this call returns
             errors = [p.exception() for p in pending]
         for error in errors:
@@ -442,6 +462,8 @@ class Predictor:
         return out
 
     def _run_frames(self, prepared: List[np.ndarray]) -> List[np.ndarray]:
+        """Frames of a model with a radius: one call for all (the neighbour lists never cross frames; with threads > 1
+        in groups of frames, `_frame_blocks`)."""
         sizes = np.array([len(a) for a in prepared])
         flat = self._infer(np.concatenate(prepared), np.repeat(np.arange(len(prepared)), sizes))
         return [part.astype(array.dtype, copy=False) for part, array in zip(np.split(flat, np.cumsum(sizes)[:-1]),

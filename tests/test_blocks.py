@@ -35,8 +35,8 @@ def test_block_bounds_cover_the_frame_and_depend_on_n_and_k_only():
 def test_blocks_give_the_whole_frames_prediction(ngsim, monkeypatch, n):
     calls = []
     run_blocks = Predictor._run_blocks
-    monkeypatch.setattr(Predictor, "_run_blocks", lambda self, feed: calls.append(len(feed["positions"])) or
-                        run_blocks(self, feed))
+    monkeypatch.setattr(Predictor, "_run_blocks", lambda self, blocks: calls.append(
+        sum(len(b["positions"]) for b in blocks)) or run_blocks(self, blocks))
     x = _frame(ngsim[1], n, n)
     want = ngsim[1].predict(x)
     scale = max(1.0, float(np.abs(want).max()))
@@ -84,11 +84,26 @@ def test_a_failing_block_is_a_model_error_and_the_predictor_recovers(ngsim, monk
     assert np.allclose(p.predict(x), ngsim[1].predict(x), atol=1e-3)
 
 
-def test_models_with_a_radius_use_intra_op_threads_instead():
-    one, two = Predictor("us101"), Predictor("us101", threads=2)
-    assert two._blocks == 1 and two._pool is None
+@pytest.mark.parametrize("name", ["us101", "eth"])
+def test_models_with_a_radius_thread_predict_frames_by_groups_of_frames(name, monkeypatch):
+    one, two = Predictor(name), Predictor(name, threads=2)
+    assert two._blocks == 2 and two._pool is not None
     x = _frame(one, 200)
-    assert np.allclose(two.predict(x), one.predict(x), atol=1e-5)
+    assert np.array_equal(two.predict(x), one.predict(x))  # one frame: one call on one core
+    calls = []
+    run_blocks = Predictor._run_blocks
+    monkeypatch.setattr(Predictor, "_run_blocks", lambda self, blocks: calls.append(
+        [len(b["positions"]) for b in blocks]) or run_blocks(self, blocks))
+    sizes = [9, 30, 0, 41, 12, 60, 7]
+    frames = [_frame(one, n, n) for n in sizes]
+    want = one.predict_frames(frames)
+    got = two.predict_frames(frames)
+    assert calls == [[80, 79]]  # whole frames per group: 9 + 30 + 0 + 41 rows, then 12 + 60 + 7
+    for a, b, n in zip(got, want, sizes):
+        assert a.shape == (n, one.spec.t_out, 2) and np.array_equal(a, b)  # the same lists, the same rows: exactly
+    monkeypatch.setattr(two._block_sessions[0], "run", lambda *args: (_ for _ in ()).throw(ModelError("group failed")))
+    with pytest.raises(ModelError, match="group failed"):
+        two.predict_frames(frames)
 
 
 def test_context_subjects_are_the_rest_of_the_frame_through_the_raw_session(ngsim):
