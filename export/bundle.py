@@ -1,7 +1,8 @@
 """`python -m export bundle RUN.onnx NAME`: ship a trained model as `pishgu_edge/models/NAME.onnx`.
 
 The card is renamed to NAME and otherwise kept as training wrote it (measured metrics, training command).
-Where the run folder holds `best.pt`, the graph is rebuilt from it with today's builder (the residual scale
+Where the run folder holds `best.pt` (or `--checkpoint` names one: `export/weights/NAME.pt` holds the bundled own
+models' weights), the graph is rebuilt from it with today's builder (the residual scale
 from the card's `--shrink`), its outputs are checked against the trained file's (so the card's metrics still
 hold), and the card's graph facts (locality radius, list length, translation invariance) are set from the
 checkpoint's config. The result is loaded through `Predictor` to check it follows the contract.
@@ -47,7 +48,8 @@ def lodo_metrics(path: Path) -> dict:
             "measured_with": "experiments/lodo_eval.py: exported ONNX files through Predictor, one call per scene"}
 
 
-def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optional[Path] = None) -> Path:
+def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optional[Path] = None,
+           checkpoint: Optional[Path] = None) -> Path:
     source = Path(source)
     proto = onnx.load(str(source))
     spec = dataclasses.replace(ModelSpec.from_metadata({p.key: p.value for p in proto.metadata_props}, str(source)),
@@ -56,7 +58,7 @@ def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optiona
         metrics = {k: v for k, v in spec.metrics.items() if k not in ("test", "cv_test")}
         spec = dataclasses.replace(spec, metrics={**metrics, "lodo": lodo_metrics(lodo)})
     target = Path(models_dir) / f"{name}.onnx"
-    checkpoint = source.parent / "best.pt"
+    checkpoint = source.parent / "best.pt" if checkpoint is None else Path(checkpoint)
     if not checkpoint.exists():
         onnx.save(attach_card(proto, spec), str(target))
         Predictor(target)
@@ -86,4 +88,7 @@ def add_cli(sub) -> None:
     parser.add_argument("name", help="the bundled name (file stem and card name)")
     parser.add_argument("--models-dir", type=Path, default=MODELS_DIR)
     parser.add_argument("--lodo", type=Path, help="experiments/lodo_eval.py --json output: the card's held-out record")
-    parser.set_defaults(func=lambda args: print(bundle(args.source, args.name, args.models_dir, args.lodo)) or 0)
+    parser.add_argument("--checkpoint", type=Path, help="the weights to rebuild from (default: best.pt beside SOURCE; "
+                        "export/weights/NAME.pt for the bundled own models)")
+    parser.set_defaults(func=lambda args: print(bundle(args.source, args.name, args.models_dir, args.lodo,
+                                                       args.checkpoint)) or 0)

@@ -292,9 +292,10 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     to_rt[0, 0] = to_rt[0, 3] = 1.0  # ux
     to_rt[1, 2], to_rt[1, 1] = 1.0, -1.0  # uy, -uy
     rt = g.reshape(g.op("MatMul", frame.axes, g.const(to_rt, "pair_rot")), [-1, 2, 2])  # (n, 2, 2)
-    local = g.op("Reshape", g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), g.const([0, -1, 4]))  # (n, K, 4)
-    phi = g.op("LeakyRelu", g.op("Add", g.op("MatMul", local, g.const(_np(model.inter_phi.weight).T, "phi_w")),
-                                 g.const(_np(model.inter_phi.bias), "phi_b")), alpha=leaky)  # (n, K, H)
+    local = g.reshape(g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), [-1, 4])  # (n K, 4)
+    # one 2-D product with the bias and the activation fused, then back to (n, K, H)
+    phi = g.reshape(g.gemm(local, _np(model.inter_phi.weight).T, _np(model.inter_phi.bias), act="LeakyRelu",
+                           name="phi", alpha=leaky), [-1, c.max_neighbours, c.interaction])
     dsq = g.op("ReduceSumSquare", OFFSETS_NAME, g.const([2]), keepdims=0)  # (n, K): |p_j - p_i|^2
     dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY))))
     weight = g.op("Mul", g.op("Unsqueeze", g.op("Exp", g.op("Mul", dist, g.const(np.array(-1.0 / rng)))),
@@ -326,8 +327,11 @@ def encode(g: _Graph, model: Pishgu, frame: FrameView, context: Optional[FrameVi
     w0, w1 = _np(gin.nn.l1.weight).T * (1 + _np(gin.eps)[0]), _np(gin.nn2.l1.weight).T
     biases = np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)])
     if frame.neighbours is not None:  # MLP1 sees the sum over each subject's neighbour list
-        others = g.gemm(neighbour_sum(g, f, frame.neighbours), np.concatenate([np.zeros_like(w0), w1], 1), biases)
-        z = g.gemm(f, np.concatenate([w0, np.zeros_like(w1)], 1), c=others, act="LeakyRelu", alpha=leaky)
+        # MLP1's first layer is linear: project every subject's features first, then sum half as many columns
+        summed = neighbour_sum(g, g.op("MatMul", f, g.const(w1, "gin_w1")), frame.neighbours)  # (n, 4T)
+        spread = np.concatenate([np.zeros((w1.shape[1], w0.shape[1])), np.eye(w1.shape[1])], 1)
+        z = g.gemm(f, np.concatenate([w0, np.zeros_like(w1)], 1), c=g.gemm(summed, spread, biases), act="LeakyRelu",
+                   alpha=leaky)
     else:
         total = g.op("ReduceSum", f, g.const([0]), keepdims=1)  # (1, 8T)
         if context is not None:  # (m, T_in, 2), m >= 0: a sum over no rows is 0

@@ -180,3 +180,24 @@ def test_a_shrunk_residual_moves_the_export_towards_constant_velocity(tmp_path):
     assert np.allclose(outputs[0.0], constant_velocity(x, 12), atol=1e-4)  # no residual: constant velocity
     assert np.allclose(outputs[0.5], (outputs[0.0] + outputs[1.0]) / 2, atol=1e-4)  # linear in alpha
     assert np.abs(outputs[1.0] - outputs[0.0]).max() > 1e-2
+
+
+OWN_MODELS = ("us101", "pedestrian", "eth", "hotel", "univ", "zara1", "zara2")
+
+
+@pytest.mark.parametrize("name", OWN_MODELS)
+def test_bundled_own_models_rebuild_from_their_weights(tmp_path, name):
+    """export/weights/NAME.pt + today's builder = the shipped file's function (bundle checks the outputs agree)."""
+    from pathlib import Path
+
+    from export.bundle import bundle
+    from pishgu_edge.domains import model_domain
+    from pishgu_edge.timing import synthetic_frames
+
+    weights = Path(__file__).resolve().parents[1] / "export" / "weights" / f"{name}.pt"
+    shipped = Predictor(name)
+    rebuilt = Predictor(bundle(shipped.path, name, tmp_path, checkpoint=weights))
+    assert rebuilt.spec == shipped.spec  # the card travels unchanged
+    for frame in synthetic_frames(model_domain(shipped.spec), [3, 90], np.random.default_rng(2)):
+        want = shipped.predict(frame)
+        assert np.abs(rebuilt.predict(frame) - want).max() <= 1e-5 * max(1.0, float(np.abs(want).max()))
