@@ -16,6 +16,7 @@ import numpy as np
 
 DENSE_MAX = 256  # below this many subjects all pairs are cheaper than the cell grid
 _NO_KEY = np.int32(np.iinfo(np.int32).max)  # the sort key of a pair that is not a candidate
+_KEY_INDEX_LIMIT = 256  # the dense path's sort keys hold a neighbour's index in their low 8 bits
 
 
 def _dense_lists(xy: np.ndarray, frame: Optional[np.ndarray], r2: float, k: int, out: np.ndarray) -> None:
@@ -130,8 +131,8 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
     r2 = float(radius) ** 2
     sizes = None if frame is None else np.bincount(frame - frame.min())
     # all pairs of the frame, unless it is several frames whose own pairs are far fewer (predict_frames)
-    if n <= min(DENSE_MAX, 256) and (sizes is None or 2 * int(np.square(sizes).sum()) > n * n):
-        _dense_lists(xy, frame, r2, k, out)  # the dense keys hold the neighbour's index in 8 bits
+    if n <= min(DENSE_MAX, _KEY_INDEX_LIMIT) and (sizes is None or 2 * int(np.square(sizes).sum()) > n * n):
+        _dense_lists(xy, frame, r2, k, out)
         return out
     if sizes is not None and sizes.max() <= DENSE_MAX:
         i, j, d2 = _frame_pairs(xy, frame, r2)  # many small frames (predict_frames): all pairs within each

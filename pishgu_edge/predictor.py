@@ -1,7 +1,7 @@
 """`Predictor`: one onnxruntime session, strict input checks, one `run` per frame for all subjects."""
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Dict, Hashable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Hashable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import onnxruntime as ort
@@ -106,11 +106,14 @@ def _check_signature(session: ort.InferenceSession, spec: ModelSpec, where: str)
 
 
 def _open(data: bytes, threads: int, providers: List[Any], where: str) -> ort.InferenceSession:
+    """A session on the model bytes with `threads` intra-op threads; ModelError when it cannot be made or read."""
     options = session_options(threads)
     options.log_severity_level = LOG_SEVERITY
     try:
         # enable_fallback=0: on failure onnxruntime would print an "EP Error" banner to stdout and retry
-        return ort.InferenceSession(data, options, providers=providers, enable_fallback=0)
+        session = ort.InferenceSession(data, options, providers=providers, enable_fallback=0)
+        session.get_modelmeta()
+        return session
     except Exception as e:  # onnxruntime raises its own exception types for corrupt files; MemoryError
         raise ModelError(f"{where} is not a loadable ONNX model ({type(e).__name__}: {str(e)[:300]})") from None
 
@@ -148,11 +151,7 @@ class Predictor:
         # More threads split a frame into row blocks (one single-threaded run each) where the graph allows it;
         # otherwise they are onnxruntime's intra-op threads (which gain little on frames this small).
         session = _open(data, 1, chosen, where)
-        try:
-            meta = session.get_modelmeta().custom_metadata_map
-        except Exception as e:
-            raise ModelError(f"{where} is not a loadable ONNX model ({type(e).__name__}: {str(e)[:300]})") from None
-        self.spec = ModelSpec.from_metadata(meta, where)
+        self.spec = ModelSpec.from_metadata(session.get_modelmeta().custom_metadata_map, where)
         _check_signature(session, self.spec, where)
         names = [i.name for i in session.get_inputs()]
         self._wants_offsets, self._takes_context = OFFSETS_NAME in names, CONTEXT_NAME in names
@@ -364,30 +363,33 @@ class Predictor:
                       frame_index: Optional[np.ndarray]) -> Optional[List[Dict[str, np.ndarray]]]:
         """Many frames' inputs (a model with a radius, frames in order) as groups of consecutive whole frames, about
         equal in rows: a neighbour list never leaves its frame, so each group is complete with its own rows."""
-        if frame_index is None or len(frame_index) < 2 or (np.diff(frame_index) < 0).any():
+        steps = None if frame_index is None else np.diff(frame_index)
+        if steps is None or not steps.any() or (steps < 0).any():  # one frame, or frames out of order
             return None
-        starts = np.flatnonzero(np.diff(frame_index)) + 1  # where a frame begins
-        if not len(starts):
-            return None
+        starts = np.flatnonzero(steps) + 1  # where a frame begins
         n, k = len(frame_index), self._blocks
         cuts = np.unique(starts[np.minimum(np.searchsorted(starts, n * np.arange(1, k) / k), len(starts) - 1)])
         bounds = [0, *cuts.tolist(), n]
         return [{name: np.where(value[lo:hi] >= 0, value[lo:hi] - lo, -1) if name == NEIGHBOURS_NAME else value[lo:hi]
                  for name, value in feed.items()} for lo, hi in zip(bounds, bounds[1:])]
 
-    def _run_blocks(self, blocks: List[Dict[str, np.ndarray]]) -> np.ndarray:
-        """Consecutive row blocks of one call at once: the first on the calling thread, the others on the pool, each
-        on its own session; their outputs in order."""
-        pending = [self._pool.submit(session.run, [OUTPUT_NAME], block)
-                   for session, block in zip(self._block_sessions, blocks[1:])]
+    def _on_threads(self, work: Callable[[Any, "_CheckedSession"], Any], items: Sequence[Any]) -> List[Any]:
+        """[work(item, session) for each item] at once: the first on the calling thread and its session, the others
+        on the pool, each on a session of its own (at most `self._blocks` items). Every one finishes (or fails)
+        before this returns; the first failure is raised."""
+        pending = [self._pool.submit(work, item, session) for item, session in zip(items[1:], self._block_sessions)]
         try:
-            first = self._session.run([OUTPUT_NAME], blocks[0])[0]
-        finally:  # every block finishes (or fails) before this call returns
+            first = work(items[0], self._session)
+        finally:
             errors = [p.exception() for p in pending]
         for error in errors:
             if error is not None:
                 raise error
-        return np.concatenate([first] + [p.result()[0] for p in pending])
+        return [first] + [p.result() for p in pending]
+
+    def _run_blocks(self, blocks: List[Dict[str, np.ndarray]]) -> np.ndarray:
+        """Consecutive row blocks of one call at once; their outputs in order."""
+        return np.concatenate(self._on_threads(lambda block, session: session.run([OUTPUT_NAME], block)[0], blocks))
 
     def _prepare(self, positions: Any, where: str = ""):
         """Validated, screened (n, t_in, 2) array of one frame, and its track ids (None for an array);
@@ -444,20 +446,9 @@ class Predictor:
         if self._pool is None or len(arrays) < 2:
             return [self._infer(array) for array in arrays]
         k = self._blocks
-
-        def frames_of(b: int, session: _CheckedSession) -> List[np.ndarray]:
-            return [self._infer(array, session=session) for array in arrays[b::k]]
-
-        pending = [self._pool.submit(frames_of, b, session) for b, session in enumerate(self._block_sessions, 1)]
-        try:
-            first = frames_of(0, self._session)
-        finally:  # every thread finishes (or fails) before this call returns
-            errors = [p.exception() for p in pending]
-        for error in errors:
-            if error is not None:
-                raise error
+        parts = self._on_threads(lambda b, session: [self._infer(a, session=session) for a in arrays[b::k]], range(k))
         out: List[np.ndarray] = [None] * len(arrays)  # type: ignore[list-item]
-        for b, part in enumerate([first] + [p.result() for p in pending]):
+        for b, part in enumerate(parts):
             out[b::k] = part
         return out
 
