@@ -6,16 +6,18 @@ domains) over all samples.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Optional, Sequence, Union
+import dataclasses
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from .datasets import Windows
 from .domains import Domain, get_domain
 from .errors import InputError, ModelError
-from .metrics import ade, constant_velocity, fde, rmse_at
+from .metrics import ade, add_noise, baseline_names, baseline_predict, constant_velocity, fde, parse_baseline, rmse_at
 
-__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn"]
+__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "baseline_predict_fn", "noisy_windows",
+           "score_baselines"]
 
 PredictFn = Callable[[np.ndarray], Any]
 
@@ -74,3 +76,31 @@ def evaluate(predict_fn: PredictFn, windows: Windows, domain: Optional[Union[Dom
 def cv_predict_fn(t_out: int) -> PredictFn:
     """The constant-velocity baseline as a predict_fn."""
     return lambda obs: constant_velocity(obs, t_out)
+
+
+def baseline_predict_fn(name: str, t_out: int) -> PredictFn:
+    """A kinematic baseline (``cv``, ``cv<k>``, ``ca<k>``; :func:`pishgu_edge.metrics.baseline_predict`) as a
+    predict_fn."""
+    parse_baseline(name)  # an unknown name fails here, not at the first scene
+    return lambda obs: baseline_predict(name, obs, t_out)
+
+
+def noisy_windows(windows: Windows, sigma: float, seed: int = 0) -> Windows:
+    """``windows`` with seeded Gaussian noise of ``sigma`` on the observed positions only (the targets stay
+    clean): what a tracker does to the histories a model sees. The same (sigma, seed) gives the same noise,
+    so a model and the baselines are scored on identical inputs."""
+    return dataclasses.replace(windows, obs=add_noise(windows.obs, sigma, seed))
+
+
+def score_baselines(windows: Windows, domain: Union[Domain, str],
+                    names: Optional[Sequence[str]] = None) -> Tuple[str, Dict[str, Dict[str, Any]]]:
+    """Every kinematic baseline that the domain's T_in allows (or ``names``) scored on ``windows``:
+    (the name with the lowest ADE, {name: score}). The best is chosen on the data being scored, so it is
+    the strongest reference a user could have picked without learning."""
+    dom = _resolve_domain(domain)
+    names = tuple(names) if names is not None else baseline_names(windows.t_in)
+    if not names:
+        raise InputError("no baselines to score")
+    results = {n: score(baseline_predict(n, windows.obs, windows.t_out), windows, dom) for n in names}
+    best = min(names, key=lambda n: results[n]["ade"])
+    return best, results

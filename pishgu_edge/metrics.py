@@ -1,4 +1,4 @@
-"""Displacement metrics (ADE, FDE, RMSE at a horizon) and the constant-velocity baseline.
+"""Displacement metrics (ADE, FDE, RMSE at a horizon) and the simple kinematic baselines.
 
 All metrics take ``pred`` and ``true`` of one shape (N, T, 2) (or (T, 2) for one subject), in
 the data's units, and are computed in float64. The one implementation used by eval, training
@@ -12,7 +12,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["ade", "fde", "rmse_at", "displacement", "constant_velocity", "horizon_step"]
+__all__ = ["ade", "fde", "rmse_at", "displacement", "constant_velocity", "constant_acceleration", "horizon_step",
+           "baseline_names", "parse_baseline", "baseline_predict", "add_noise"]
 
 
 def _pair(pred, true) -> Tuple[np.ndarray, np.ndarray]:
@@ -79,21 +80,87 @@ def rmse_at(pred, true, fps: float, seconds: Union[float, Sequence[float]]):
     return out[0] if scalar else out
 
 
-def constant_velocity(obs, t_out: int) -> np.ndarray:
-    """Constant-velocity prediction: the last observed step's displacement repeated.
-
-    ``obs`` (N, T_in, 2) (or (T_in, 2)), T_in >= 2 -> (N, t_out, 2) absolute positions, float32
-    for float32 (or integer) input, float64 for float64 input.
-    """
+def _observed(obs, t_out, need: int, what: str) -> np.ndarray:
     o = np.asarray(obs)
-    if o.ndim not in (2, 3) or o.shape[-1] != 2 or o.shape[-2] < 2:
-        raise InputError(f"expected observed positions of shape (N, T_in, 2) with T_in >= 2, "
-                         f"got {o.shape}")
+    if o.ndim not in (2, 3) or o.shape[-1] != 2 or o.shape[-2] < need:
+        raise InputError(f"{what} needs observed positions of shape (N, T_in, 2) with T_in >= {need}, got {o.shape}")
     if isinstance(t_out, bool) or not isinstance(t_out, (int, np.integer)) or t_out < 1:
         raise InputError(f"t_out must be a positive integer, got {t_out!r}")
-    dtype = np.float64 if o.dtype == np.float64 else np.float32
-    o = o.astype(np.float64)
-    last = o[..., -1:, :]
-    step = last - o[..., -2:-1, :]
-    k = np.arange(1, t_out + 1, dtype=np.float64)[:, None]
-    return (last + k * step).astype(dtype)
+    return o
+
+
+def _steps_ahead(t_out: int) -> np.ndarray:
+    return np.arange(1, t_out + 1, dtype=np.float64)[:, None]
+
+
+def _out_dtype(o: np.ndarray):
+    return np.float64 if o.dtype == np.float64 else np.float32
+
+
+def constant_velocity(obs, t_out: int, k: int = 1) -> np.ndarray:
+    """Constant velocity from the last observed position, the velocity taken over the last ``k`` steps
+    ((p[-1] - p[-1-k]) / k; k = 1 is the last step's displacement repeated, "CV"; a longer k averages out
+    a tracker's jitter). ``obs`` (N, T_in, 2) (or (T_in, 2)), T_in > k -> (N, t_out, 2) absolute positions,
+    float32 for float32 (or integer) input, float64 for float64 input.
+    """
+    o = _observed(obs, t_out, k + 1, f"constant velocity over {k} steps")
+    p = o.astype(np.float64)
+    velocity = (p[..., -1:, :] - p[..., -1 - k:-k, :]) / k
+    return (p[..., -1:, :] + _steps_ahead(t_out) * velocity).astype(_out_dtype(o))
+
+
+def constant_acceleration(obs, t_out: int, k: int = 4) -> np.ndarray:
+    """Constant acceleration from the last observed position: the mean velocities over the last ``k`` steps
+    and the ``k`` before them give the acceleration; the velocity at the last observation is the recent one
+    advanced by half a window. Needs T_in > 2 k. Shapes and dtypes as :func:`constant_velocity`.
+    """
+    o = _observed(obs, t_out, 2 * k + 1, f"constant acceleration over 2 x {k} steps")
+    p = o.astype(np.float64)
+    last = p[..., -1:, :]
+    recent = (last - p[..., -1 - k:-k, :]) / k
+    before = (p[..., -1 - k:-k, :] - p[..., -1 - 2 * k:p.shape[-2] - 2 * k, :]) / k
+    accel = (recent - before) / k
+    velocity = recent + accel * (k / 2)
+    t = _steps_ahead(t_out)
+    return (last + t * velocity + 0.5 * t * t * accel).astype(_out_dtype(o))
+
+
+# A user picks one of these without learning anything: CV-k and constant acceleration over k steps.
+CV_STEPS = (1, 2, 4, 8)
+CA_STEPS = (2, 3, 4, 7)
+
+
+def baseline_names(t_in: int) -> Tuple[str, ...]:
+    """The kinematic baselines that ``t_in`` observed steps allow: ``cv<k>`` (a k of 8 or more becomes the
+    longest, ``t_in - 1``) and ``ca<k>`` (needs 2 k < t_in)."""
+    cv = sorted({min(k, t_in - 1) for k in CV_STEPS})
+    ca = [k for k in CA_STEPS if 2 * k < t_in]
+    return tuple(f"cv{k}" for k in cv) + tuple(f"ca{k}" for k in ca)
+
+
+def parse_baseline(name: str) -> Tuple[str, int]:
+    """(``"cv"`` or ``"ca"``, k) of a baseline name (``cv`` = ``cv1``, ``cv<k>``, ``ca<k>``, k >= 1)."""
+    kind, steps = str(name)[:2], str(name)[2:]
+    if kind not in ("cv", "ca") or not (steps.isdigit() or (kind == "cv" and not steps)) \
+            or (steps and (not steps.isascii() or int(steps) < 1)):
+        raise InputError(f"unknown baseline {name!r}; expected cv, cv<k> or ca<k> with k >= 1, e.g. "
+                         f"{', '.join(baseline_names(15))}")
+    return kind, int(steps or 1)
+
+
+def baseline_predict(name: str, obs, t_out: int) -> np.ndarray:
+    """Prediction of the baseline ``name`` (see :func:`parse_baseline` and :func:`baseline_names`)."""
+    kind, k = parse_baseline(name)
+    return constant_velocity(obs, t_out, k) if kind == "cv" else constant_acceleration(obs, t_out, k)
+
+
+def add_noise(obs, sigma: float, seed: int = 0) -> np.ndarray:
+    """``obs`` plus seeded Gaussian noise of ``sigma`` (data units) on every coordinate, what a tracker's
+    jitter does to observed positions; a float32 copy (``obs`` itself when sigma is 0)."""
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"noise sigma must be a finite number >= 0, got {sigma!r}")
+    o = np.asarray(obs, dtype=np.float32)
+    if sigma == 0:
+        return o
+    noise = np.random.default_rng(seed).standard_normal(o.shape) * float(sigma)
+    return (o + noise).astype(np.float32)

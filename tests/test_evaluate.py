@@ -96,8 +96,7 @@ def test_cli_baseline_us101(shared, tmp_path):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["eval", "--data", "X"], "either --model"),
-    (["eval", "--data", "X", "--baseline", "cv", "--model", "m"], "either --model"),
+    (["eval", "--data", "X"], "give --model"),
     (["eval", "--data", "/nonexistent/x.txt", "--baseline", "cv"], "no such file"),
 ])
 def test_cli_errors(argv, match, capsys):
@@ -268,3 +267,57 @@ def test_eval_the_shared_vehicle_sets(shared, tmp_path, capsys):
     res = json.loads(out.read_text())
     assert len(res["files"]) == 11 and sum(f["samples"] for f in res["files"]) == res["samples"] > 500
     assert 0.2 < res["ade"] < 5.0
+
+
+def test_best_baseline_is_the_lowest_and_named(tmp_path, capsys):
+    from pishgu_edge.evaluate import noisy_windows, score_baselines
+    from pishgu_edge.metrics import baseline_predict
+
+    d = _toy_sgan(tmp_path)
+    w = noisy_windows(sgan_windows(d), 0.05, seed=1)
+    best, results = score_baselines(w, "hotel")
+    assert set(results) == {"cv1", "cv2", "cv4", "cv7", "ca2", "ca3"}
+    assert results[best]["ade"] == min(r["ade"] for r in results.values())
+    assert results["cv4"]["ade"] == pytest.approx(score(baseline_predict("cv4", w.obs, 12), w, "hotel")["ade"])
+    out = tmp_path / "r.json"
+    assert _main(["eval", "--baseline", "best", "--noise", "0.05", "--seed", "1", "--data", str(d),
+                  "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["model"] == f"best ({best})" and res["best_baseline"] == best
+    assert res["ade"] == pytest.approx(results[best]["ade"]) and res["noise"] == 0.05 and res["seed"] == 1
+    assert "<- best" in capsys.readouterr().out
+
+
+def test_noise_changes_the_observations_only(tmp_path):
+    from pishgu_edge.evaluate import noisy_windows
+
+    w = sgan_windows(_toy_sgan(tmp_path))
+    n = noisy_windows(w, 0.1, seed=0)
+    assert np.array_equal(n.fut, w.fut) and not np.array_equal(n.obs, w.obs)
+    assert np.array_equal(noisy_windows(w, 0.1, seed=0).obs, n.obs)
+    assert abs(float((n.obs - w.obs).std()) - 0.1) < 0.02
+
+
+def test_model_against_a_baseline_under_noise(tmp_path, capsys):
+    d = _toy_sgan(tmp_path)
+    out = tmp_path / "r.json"
+    assert _main(["eval", "--model", "hotel", "--baseline", "cv4", "--noise", "0.05", "--data", str(d),
+                  "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    from pishgu_edge import Predictor
+    from pishgu_edge.evaluate import noisy_windows
+
+    w = noisy_windows(sgan_windows(d), 0.05, seed=0)
+    assert res["ade"] == pytest.approx(evaluate(Predictor("hotel").predict, w, "hotel")["ade"])
+    assert res["baseline"]["name"] == "cv4"
+    printed = capsys.readouterr().out
+    assert "vs baseline" in printed and "sigma 0.05" in printed
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--baseline", "cv0"], "unknown baseline"), (["--baseline", "cv", "--noise", "-1"], "sigma"),
+    (["--baseline", "cv", "--noise", "nan"], "sigma")])
+def test_bad_baseline_or_noise_is_a_usage_error(argv, match, capsys):
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["eval", "--data", "x.txt", *argv])
+    assert match in capsys.readouterr().err

@@ -86,3 +86,54 @@ def test_cv_exact_on_linear_motion(start, vx, vy, t_out):
     np.testing.assert_allclose(pred, track[:, t_in:], atol=1e-9)
     assert ade(pred, track[:, t_in:]) == pytest.approx(0.0, abs=1e-6)
     assert fde(pred + np.array([3.0, 4.0]), track[:, t_in:]) == pytest.approx(5.0)
+
+
+def _track(t_in: int, accel: float = 0.0):
+    t = np.arange(t_in + 25, dtype=np.float64)
+    return np.stack([1.5 * t + 0.5 * accel * t * t, -0.5 * t], -1)[None]
+
+
+def test_baselines_are_exact_on_their_own_motion():
+    from pishgu_edge.metrics import baseline_names, baseline_predict, constant_acceleration
+
+    line, curve = _track(15), _track(15, accel=0.2)
+    for name in baseline_names(15):
+        np.testing.assert_allclose(baseline_predict(name, line[:, :15], 25), line[:, 15:], atol=1e-9)
+    np.testing.assert_allclose(constant_acceleration(curve[:, :15], 25, 4), curve[:, 15:], atol=1e-9)
+    assert np.abs(constant_velocity(curve[:, :15], 25, 4) - curve[:, 15:]).max() > 1.0
+    # CV over k steps is the mean velocity of the last k steps from the last position
+    obs = np.array([[[0, 0], [1, 0], [3, 0], [4, 0], [8, 0]]], np.float32)
+    np.testing.assert_allclose(constant_velocity(obs, 1, 4)[0, 0], [10.0, 0.0])
+    np.testing.assert_allclose(constant_velocity(obs, 1)[0, 0], [12.0, 0.0])
+    assert baseline_names(8) == ("cv1", "cv2", "cv4", "cv7", "ca2", "ca3")
+    assert baseline_names(15) == ("cv1", "cv2", "cv4", "cv8", "ca2", "ca3", "ca4", "ca7")
+
+
+@pytest.mark.parametrize("name", ["ca", "cv0", "cvx", "best", "cv\u0663", "", "ca-1"])
+def test_unknown_baselines_are_refused(name):
+    from pishgu_edge.metrics import baseline_predict
+
+    with pytest.raises(InputError, match="unknown baseline"):
+        baseline_predict(name, np.zeros((1, 8, 2)), 12)
+
+
+def test_baseline_needs_enough_history():
+    from pishgu_edge.metrics import baseline_predict
+
+    with pytest.raises(InputError, match="T_in >= 9"):
+        baseline_predict("cv8", np.zeros((1, 8, 2)), 12)
+    with pytest.raises(InputError, match="2 x 4"):
+        baseline_predict("ca4", np.zeros((1, 8, 2)), 12)
+
+
+def test_noise_is_seeded_and_leaves_the_input_alone():
+    from pishgu_edge.metrics import add_noise
+
+    obs = np.zeros((50, 8, 2), np.float32)
+    a, b, c = add_noise(obs, 0.1, 3), add_noise(obs, 0.1, 3), add_noise(obs, 0.1, 4)
+    assert np.array_equal(a, b) and not np.array_equal(a, c) and not obs.any()
+    assert a.dtype == np.float32 and abs(a.std() - 0.1) < 0.01
+    assert add_noise(obs, 0.0) is obs
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="sigma"):
+            add_noise(obs, bad)

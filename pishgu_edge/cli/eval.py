@@ -15,7 +15,8 @@ from .. import predictor
 from ..datasets import LABELLED_KINDS, US101_SPLITS, Windows, data_files, default_domain, detect_kind, load_windows
 from ..domains import DOMAINS, Domain, get_domain, model_domain
 from ..errors import DataError, PishguError
-from ..evaluate import cv_predict_fn, predict_windows, score
+from ..evaluate import noisy_windows, predict_windows, score, score_baselines
+from ..metrics import baseline_predict, parse_baseline
 from .args import add_max_speed, add_threads
 from .plots import pyplot
 
@@ -82,8 +83,15 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--model", help="bundled model name or path to an .onnx file")
     p.add_argument("--data", required=True,
                    help="Social-GAN .txt file or folder, the US-101 CSV, or a vehicle .csv file or folder")
-    p.add_argument("--baseline", choices=["cv"],
-                   help="score constant velocity instead of a model (no --model)")
+    p.add_argument("--baseline", type=_baseline_name, metavar="NAME",
+                   help="a kinematic baseline: cv (= cv1, the last step repeated), cv<k> (constant velocity over the "
+                        "last k steps), ca<k> (constant acceleration from the last 2 x k steps), or best (every one "
+                        "the model's T_in allows, the best on this data named in the output); alone it is scored "
+                        "instead of a model, with --model the model is also compared with it")
+    p.add_argument("--noise", type=_sigma, default=0.0, metavar="SIGMA",
+                   help="add seeded Gaussian noise of SIGMA (the data's units, e.g. 0.05 m) to every observed "
+                        "coordinate, for the model and the baseline alike (targets stay clean): a tracker's jitter")
+    p.add_argument("--seed", type=int, default=0, help="seed of --noise (default 0)")
     p.add_argument("--domain", choices=sorted(DOMAINS),
                    help="domain for --baseline (default: from the data: us101, or the ETH/UCY "
                         "split named in the path, else eth); with --model it must agree with "
@@ -101,6 +109,25 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     add_threads(p)
     p.set_defaults(func=run)
     return p
+
+
+def _baseline_name(text: str) -> str:
+    if text != "best":
+        try:
+            parse_baseline(text)
+        except PishguError as e:
+            raise argparse.ArgumentTypeError(f"{e}, or best") from None
+    return text
+
+
+def _sigma(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a noise sigma >= 0 in the data's units, got {text!r}")
+    return v
 
 
 def _breakdown(pred: np.ndarray, windows: Windows, domain: Domain, files: List[Path]) -> List[Dict[str, Any]]:
@@ -143,14 +170,31 @@ def _table(res: Dict[str, Any], units: str) -> str:
     u = f" {units}" if units else ""
     rows = [("model", str(res["model"])), ("data", str(res["data"])),
             ("domain", str(res["domain"])), ("samples", str(res["samples"])),
-            ("scenes", str(res["scenes"])), ("ADE", f"{res['ade']:.4f}{u}"),
-            ("FDE", f"{res['fde']:.4f}{u}")]
+            ("scenes", str(res["scenes"]))]
     if "split" in res:
         rows.insert(2, ("split", res["split"]))
+    if res.get("noise"):
+        rows.append(("noise", f"sigma {res['noise']:g}{u}, seed {res['seed']}"))
+    rows += [("ADE", f"{res['ade']:.4f}{u}"), ("FDE", f"{res['fde']:.4f}{u}")]
     for s, v in zip(res.get("rmse_seconds", ()), res.get("rmse", ())):
         rows.append((f"RMSE@{s:g}s", f"{v:.4f}{u}"))
+    base = res.get("baseline")
+    if base is not None:
+        rows.append((f"baseline {base['name']}", f"ADE {base['ade']:.4f}{u}, FDE {base['fde']:.4f}{u}"))
+        rows.append(("vs baseline", f"ADE {_percent(res['ade'], base['ade'])}, FDE {_percent(res['fde'], base['fde'])}"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k.ljust(w)}  {v}" for k, v in rows)
+
+
+def _percent(value: float, reference: float) -> str:
+    return f"{100.0 * (value / reference - 1.0):+.1f}%"
+
+
+def _baselines_table(baselines: Dict[str, Dict[str, Any]], best: str, units: str) -> str:
+    lines = [f"  {'baseline':<8}  {'ADE':>8}  {'FDE':>8}"]
+    for name, r in baselines.items():
+        lines.append(f"  {name:<8}  {r['ade']:>8.4f}  {r['fde']:>8.4f}" + ("  <- best" if name == best else ""))
+    return f"baselines ({units}):\n" + "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,33 +207,48 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if (args.model is None) == (args.baseline is None):
-        raise PishguError("give either --model NAME_OR_PATH or --baseline cv")
+    if args.model is None and args.baseline is None:
+        raise PishguError("give --model NAME_OR_PATH, --baseline NAME (cv, cv<k>, ca<k>, best), or both")
     if args.plot:
         pyplot()  # fail before the (possibly long) evaluation
     kind = detect_kind(args.data, LABELLED_KINDS)
-    if args.baseline == "cv":
+    model = None
+    if args.model is None:
         domain = get_domain(args.domain) if args.domain else default_domain(args.data)
-        predict_fn = cv_predict_fn(domain.t_out)
-        model_name = "cv"
     else:
         options = {} if args.max_speed is None else {"max_speed": args.max_speed}
         model = predictor.Predictor(args.model, threads=args.threads, **options)
         domain = model_domain(model.spec, args.domain)
-        predict_fn = model.predict
-        model_name = str(args.model)
     windows = load_windows(args.data, domain, split=args.split, check=not args.allow_mismatch)
     if windows.n_samples == 0:
         raise _no_windows(args, kind, domain)
-    pred = predict_windows(predict_fn, windows)
-    res: Dict[str, Any] = {"model": model_name, "data": str(args.data), "domain": domain.name,
-                           "units": domain.units}
+    windows = noisy_windows(windows, args.noise, args.seed)
+    baselines: Dict[str, Dict[str, Any]] = {}
+    base_name = args.baseline
+    if args.baseline == "best":
+        base_name, baselines = score_baselines(windows, domain)
+    if model is not None:
+        pred = predict_windows(model.predict, windows)
+    else:
+        pred = baseline_predict(base_name, windows.obs, domain.t_out)
+    label = str(args.model) if model is not None else (f"best ({base_name})" if baselines else base_name)
+    res: Dict[str, Any] = {"model": label, "data": str(args.data),
+                           "domain": domain.name, "units": domain.units}
     if kind == "us101":
         res["split"] = args.split
+    if args.noise:
+        res.update(noise=args.noise, seed=args.seed)
     res.update(score(pred, windows, domain))
+    if model is not None and base_name is not None:
+        base = baselines.get(base_name) or score(baseline_predict(base_name, windows.obs, domain.t_out), windows, domain)
+        res["baseline"] = {"name": base_name, **base}
+    if baselines:
+        res["best_baseline"], res["baselines"] = base_name, baselines
     if Path(args.data).is_dir():
         res["files"] = _breakdown(pred, windows, domain, data_files(args.data, kind))
     print(_table(res, domain.units))
+    if baselines:
+        print(_baselines_table(baselines, base_name, domain.units))
     if "files" in res:
         print(_breakdown_table(res["files"], domain.units))
     if args.json:
@@ -201,6 +260,6 @@ def _run(args: argparse.Namespace) -> int:
             raise PishguError(f"{args.json}: cannot write JSON: {e.strerror or e}") from None
     if args.plot:
         out = plot_scenes(windows, pred, args.plot, n=args.plot_scenes,
-                          title=f"{model_name} on {Path(args.data).name}", units=domain.units)
+                          title=f"{res['model']} on {Path(args.data).name}", units=domain.units)
         print(f"plot written to {out}")
     return 0
