@@ -14,7 +14,7 @@ import numpy as np
 from .datasets import Windows
 from .domains import Domain, get_domain
 from .errors import InputError, ModelError
-from .metrics import ade, add_noise, baseline_names, baseline_predict, constant_velocity, fde, parse_baseline, rmse_at
+from .metrics import add_noise, ade, baseline_names, baseline_predict, constant_velocity, fde, parse_baseline, rmse_at
 
 __all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "baseline_predict_fn", "noisy_windows",
            "score_baselines"]

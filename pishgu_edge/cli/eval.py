@@ -181,7 +181,8 @@ def _table(res: Dict[str, Any], units: str) -> str:
     base = res.get("baseline")
     if base is not None:
         rows.append((f"baseline {base['name']}", f"ADE {base['ade']:.4f}{u}, FDE {base['fde']:.4f}{u}"))
-        rows.append(("vs baseline", f"ADE {_percent(res['ade'], base['ade'])}, FDE {_percent(res['fde'], base['fde'])}"))
+        ade_change, fde_change = _percent(res["ade"], base["ade"]), _percent(res["fde"], base["fde"])
+        rows.append(("vs baseline", f"ADE {ade_change}, FDE {fde_change}"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k.ljust(w)}  {v}" for k, v in rows)
 
@@ -240,7 +241,8 @@ def _run(args: argparse.Namespace) -> int:
         res.update(noise=args.noise, seed=args.seed)
     res.update(score(pred, windows, domain))
     if model is not None and base_name is not None:
-        base = baselines.get(base_name) or score(baseline_predict(base_name, windows.obs, domain.t_out), windows, domain)
+        base = baselines.get(base_name) or score(baseline_predict(base_name, windows.obs, domain.t_out), windows,
+                                                 domain)
         res["baseline"] = {"name": base_name, **base}
     if baselines:
         res["best_baseline"], res["baselines"] = base_name, baselines
