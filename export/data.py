@@ -11,7 +11,11 @@ observed and future positions alike) with torch ops on the batch:
 * reflection (y -> -y before the rotation) with probability 1/2,
 * optional isotropic scale (uniform in [1 - s, 1 + s]) about the same centre,
 * optional translation (normal, sigma metres per axis),
-* optional observation noise (normal, sigma per coordinate, observed steps only; targets clean).
+* optional time smoothing of each scene's whole window (observed and future steps, a Gaussian of a random
+  width in [0, smooth] steps per scene), so sources annotated with different smoothing look alike,
+* optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
+  per scene uniformly in [0, noise_max] so one model sees clean and tracker-like inputs; ``noise_corr`` mixes in
+  temporally correlated jitter (an AR(1) series of that coefficient, the same marginal sigma).
 """
 from __future__ import annotations
 
@@ -114,10 +118,14 @@ class Augment:
     scale: float = 0.0  # scale factor uniform in [1 - scale, 1 + scale]
     translate: float = 0.0  # sigma of a normal shift per axis
     noise: float = 0.0  # sigma of per-coordinate noise on observed positions
+    noise_max: float = 0.0  # per scene, a noise sigma uniform in [0, noise_max] (added to ``noise``)
+    noise_corr: float = 0.0  # AR(1) coefficient of the noise along time (0 = white)
+    smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
 
     @property
     def active(self) -> bool:
-        return self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
+        return (self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
+                or self.noise_max > 0 or self.smooth > 0)
 
     def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
         if not self.active:
@@ -146,6 +154,39 @@ class Augment:
             return torch.einsum("ntj,nij->nti", p - ci, mi) + ti
 
         obs, fut = apply(batch.obs), apply(batch.fut)
-        if self.noise > 0:
-            obs = obs + torch.randn(obs.shape, generator=g, dtype=dtype) * self.noise
+        if self.smooth > 0:
+            width = torch.rand(s, generator=g, dtype=dtype)[fi] * self.smooth
+            whole = smooth_in_time(torch.cat([obs, fut], 1), width, math.ceil(3 * self.smooth))
+            obs, fut = whole[:, :obs.shape[1]], whole[:, obs.shape[1]:]
+        if self.noise > 0 or self.noise_max > 0:
+            sigma = self.noise + torch.rand(s, generator=g, dtype=dtype)[fi] * self.noise_max
+            obs = obs + jitter(obs.shape, self.noise_corr, g, dtype) * sigma[:, None, None]
         return Batch(obs, fut, fi, s)
+
+
+def smooth_in_time(p: torch.Tensor, width: torch.Tensor, half: int) -> torch.Tensor:
+    """Each track of p (n, T, 2) smoothed by a Gaussian of its own ``width`` (n,) steps (0 = unchanged).
+
+    The ends are padded by point reflection (2 p[0] - p[k]), so a straight, steady track is unchanged and
+    no end is pulled towards the middle."""
+    left = 2 * p[:, :1] - p[:, 1:half + 1].flip(1)
+    right = 2 * p[:, -1:] - p[:, -half - 1:-1].flip(1)
+    padded = torch.cat([left, p, right], 1)
+    offsets = torch.arange(-half, half + 1, dtype=p.dtype)
+    weights = torch.exp(-0.5 * (offsets[None] / width.clamp_min(1e-3)[:, None]) ** 2)
+    weights = weights / weights.sum(1, keepdim=True)  # width 0: all weight on the middle tap
+    t = p.shape[1]
+    windows = padded.unfold(1, 2 * half + 1, 1)[:, :t]  # (n, T, 2, taps)
+    return (windows * weights[:, None, None, :]).sum(-1)
+
+
+def jitter(shape, corr: float, generator, dtype) -> torch.Tensor:
+    """Standard normal noise of ``shape`` (n, T, 2), AR(1)-correlated along T with coefficient ``corr``."""
+    white = torch.randn(shape, generator=generator, dtype=dtype)
+    if not corr:
+        return white
+    out = [white[:, 0]]
+    keep = math.sqrt(1 - corr * corr)  # the stationary sigma stays 1
+    for t in range(1, shape[1]):
+        out.append(corr * out[-1] + keep * white[:, t])
+    return torch.stack(out, 1)

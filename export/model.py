@@ -28,10 +28,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pishgu_edge.metrics import baseline_names, baseline_predict, parse_baseline
 from pishgu_edge.neighbours import neighbour_lists
 
 FRAMES = ("absolute", "last", "heading")
@@ -72,6 +74,16 @@ class PishguConfig:
     # speed_floor units per step), so a fast and a slow walker on the same path look the same.
     speed_floor: float = field(default=0.0, metadata=_help(
         "heading frame scaled by 1 / max(last step length, this) in units per step (0 = off)"))
+    # Behind a tracker the last step is the noisiest thing in a track: the velocity that sets the heading frame,
+    # the speed scale, the interaction step and the constant-velocity residual can be taken over k steps.
+    velocity_steps: int = field(default=1, metadata=_help(
+        "steps over which the velocity behind the heading frame, speed scale, interaction and CV residual is "
+        "measured ((p[-1] - p[-1-k]) / k; 1 = the last step)"))
+    # The residual is then over a per-subject mix of kinematic predictions that the network weighs (softmax of
+    # one linear layer on its last features), e.g. long-window CV for a jittery track, CA on a curve.
+    kinematic_choice: str = field(default="", metadata=_help(
+        "comma list of baselines (pishgu_edge.metrics: cv<k>, ca<k>) whose per-subject softmax mix, chosen by "
+        "the network, replaces constant velocity under the residual (needs cv_residual; empty = off)"))
     neighbour_radius: float = field(default=0.0, metadata=_help(
         "neighbourhood radius R in the model's units (0 = every subject of the frame, the paper's GIN)"))
     max_neighbours: int = field(default=16, metadata=_help("at most this many nearest neighbours within R"))
@@ -92,6 +104,15 @@ class PishguConfig:
             raise ValueError("residual_scale must be in [0, 1] and needs cv_residual")
         if self.speed_floor < 0 or (self.speed_floor and self.frame != "heading"):
             raise ValueError("speed_floor must be >= 0 and needs frame='heading'")
+        if self.velocity_steps < 1:
+            raise ValueError(f"velocity_steps must be >= 1, got {self.velocity_steps}")
+        if self.kinematic_choice:
+            if not self.cv_residual or self.frame == "absolute":
+                raise ValueError("kinematic_choice needs cv_residual and a relative frame (last or heading)")
+            for name in self.choices:
+                parse_baseline(name)  # an InputError (a ValueError) naming the bad entry
+            if len(set(self.choices)) != len(self.choices):
+                raise ValueError(f"kinematic_choice repeats a name: {self.kinematic_choice!r}")
         if self.neighbour_radius < 0 or self.max_neighbours < 1:
             raise ValueError("neighbour_radius must be >= 0 and max_neighbours >= 1")
         if self.neighbour_radius and self.frame == "absolute":
@@ -108,6 +129,11 @@ class PishguConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def choices(self) -> tuple:
+        """The baselines of kinematic_choice, in order."""
+        return tuple(n.strip() for n in self.kinematic_choice.split(",") if n.strip())
 
     @property
     def takes_context(self) -> bool:
@@ -246,9 +272,23 @@ def frame_pairs(n: int, frame_index=None, n_frames: int | None = None):
     return i[keep], j[keep]
 
 
-def heading_axes(positions, tiny: float = 1e-6):
-    """Unit vector of each subject's last step (+x where it stood still) and its left normal."""
-    v = positions[:, -1] - positions[:, -2]
+def velocity(positions, steps: int = 1):
+    """Mean displacement per step over the last ``steps`` steps: (n, 2)."""
+    return (positions[:, -1] - positions[:, -1 - steps]) / steps
+
+
+def kinematic_maps(names, t_in: int, t_out: int):
+    """(C, T_out, T_in): baseline c's future offsets from the last position are maps[c] @ track (per axis), for
+    a track whose last position is the origin. Read off the runtime's own baselines (they are linear in the
+    track), so training and `pishgu-edge eval --baseline` mean the same thing by each name."""
+    basis = np.zeros((t_in, t_in, 2))
+    basis[np.arange(t_in), np.arange(t_in), 0] = 1.0
+    return torch.tensor(np.stack([baseline_predict(n, basis, t_out)[:, :, 0].T for n in names]), dtype=torch.float32)
+
+
+def heading_axes(positions, tiny: float = 1e-6, steps: int = 1):
+    """Unit vector of each subject's velocity over ``steps`` (+x where it stood still) and its left normal."""
+    v = velocity(positions, steps)
     speed = v.norm(dim=-1, keepdim=True)
     u = torch.where(speed > tiny, v / speed.clamp_min(tiny), torch.tensor([1.0, 0.0], dtype=v.dtype))
     return u, torch.stack([-u[:, 1], u[:, 0]], -1)
@@ -259,6 +299,12 @@ class Pishgu(nn.Module):
         super().__init__()
         self.config = c = config
         t = c.t_in
+        # the options whose limits depend on t_in, which the training CLI sets after building the config
+        if c.velocity_steps >= t:
+            raise ValueError(f"velocity_steps must be below t_in = {t}, got {c.velocity_steps}")
+        if set(c.choices) - set(baseline_names(t)):
+            raise ValueError(f"kinematic_choice {sorted(set(c.choices) - set(baseline_names(t)))} does not fit "
+                             f"t_in = {t}; choose from {baseline_names(t)}")
         self.fc = nn.Linear(4 * t, 8 * t)
         self.conv1 = GIN(8 * t, c.negative_slope)
         self.conv2Da = nn.Conv2d(2, 64, (2, 2), stride=2)
@@ -273,6 +319,9 @@ class Pishgu(nn.Module):
             self.inter_phi = nn.Linear(4, h)
             self.inter_mid = nn.Linear(h, h)
             self.inter_out = nn.Linear(h, 2 * t)
+        if c.kinematic_choice:
+            self.choice = nn.Linear(256, len(c.choices))
+            self.register_buffer("kinematics", kinematic_maps(c.choices, t, c.t_out), persistent=False)
 
     # Each method below is one block of the ONNX graph (export/onnx_export.py builds them in this order).
     def to_frame(self, positions):
@@ -283,9 +332,10 @@ class Pishgu(nn.Module):
         rel = positions - last
         if self.config.frame == "last":
             return rel, (last, None)
-        u, left = heading_axes(positions)
-        if self.config.speed_floor:  # scaled axes: the frame's unit is the subject's own last step
-            scale = (positions[:, -1] - positions[:, -2]).norm(dim=-1, keepdim=True).clamp_min(self.config.speed_floor)
+        k = self.config.velocity_steps
+        u, left = heading_axes(positions, steps=k)
+        if self.config.speed_floor:  # scaled axes: the frame's unit is the subject's own speed per step
+            scale = velocity(positions, k).norm(dim=-1, keepdim=True).clamp_min(self.config.speed_floor)
             u, left = u / scale, left / scale
         local = torch.stack([(rel * u[:, None]).sum(-1), (rel * left[:, None]).sum(-1)], -1)
         return local, (last, (u, left))
@@ -309,8 +359,8 @@ class Pishgu(nn.Module):
         if not c.interaction:
             return None
         n, slope, r = positions.shape[0], c.negative_slope, c.interaction_range
-        u, left = heading_axes(positions)
-        step = (positions[:, -1] - positions[:, -2]) * c.interaction_step_scale
+        u, left = heading_axes(positions, steps=c.velocity_steps)
+        step = velocity(positions, c.velocity_steps) * c.interaction_step_scale
         pv = torch.cat([positions[:, -1] / r, step], 1)  # (n, 4)
         if neighbours is not None:
             valid = neighbours >= 0
@@ -358,6 +408,16 @@ class Pishgu(nn.Module):
         """conv 2x1/s2 on a channels-last map (n, H, C) -> (n, rows_out, C_out)."""
         return F.leaky_relu(conv_linear(row_pairs(h, rows_out), conv), self.config.negative_slope)
 
+    def kinematic_base(self, x, h):
+        """Future offsets (n, T_out, 2) the residual is added to, in the network frame: constant velocity over
+        velocity_steps, or the softmax-weighted mix of the kinematic_choice baselines (weights from h (n, 1, 256))."""
+        c = self.config
+        if not c.kinematic_choice:
+            steps = torch.arange(1, c.t_out + 1, dtype=x.dtype)[:, None]
+            return steps * ((x[:, -1] - x[:, -1 - c.velocity_steps]) / c.velocity_steps)[:, None]
+        weights = torch.softmax(self.choice(h[:, 0]), -1)  # (n, C)
+        return torch.einsum("nc,cti,nid->ntd", weights, self.kinematics, x)
+
     def head(self, h):
         """The 1x1 conv on the last one-row map (n, 1, 256) -> future steps (n, T_out, 2)."""
         out = conv_linear(h[:, 0], self.conv2Dd) * self.config.residual_scale
@@ -395,10 +455,10 @@ class Pishgu(nn.Module):
         h = self.cbam1(self.first_conv(disp, g))
         h = self.cbam2(self.pair_conv(h, self.conv2Db, h2))
         h = self.cbam3(self.pair_conv(h, self.conv2Dc, h3))
-        steps = self.head(h)
+        offsets = self.head(h).cumsum(1)
         if self.config.cv_residual:
-            steps = steps + disp[:, -1:]
-        return self.from_frame(steps.cumsum(1), undo, positions)
+            offsets = offsets + self.kinematic_base(x, h)
+        return self.from_frame(offsets, undo, positions)
 
 
 def count_parameters(model: nn.Module) -> int:

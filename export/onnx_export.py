@@ -190,6 +190,14 @@ def _track_maps(t: int, t_out: int) -> dict:
     return {"eye": eye, "last": last, "swap": swap, "diff": diff, "to_end": to_end}
 
 
+def velocity_map(t: int, steps: int) -> np.ndarray:
+    """(2 T_in, 2): flat track @ this = `model.velocity` over `steps` steps."""
+    m = np.zeros((2 * t, 2))
+    m[2 * (t - 1):] += np.eye(2) / steps
+    m[2 * (t - 1 - steps): 2 * (t - steps)] -= np.eye(2) / steps
+    return m
+
+
 def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
     """`Pishgu.to_frame` of the graph input `source` (the positions, or the context subjects)."""
     c, t = model.config, model.config.t_in
@@ -201,11 +209,9 @@ def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
         return FrameView(flat, flat, eye, None, nb)
     if c.frame == "last":
         return FrameView(flat, flat, rel, None, nb)
-    # u = last step / |last step| (+x where still); local = (rel . u, rel . left) with left = (-uy, ux):
+    # u = v / |v| with v the velocity (+x where still); local = (rel . u, rel . left) with left = (-uy, ux):
     # local_x = rel_x ux + rel_y uy, local_y = rel_y ux - rel_x uy, i.e. rel * ux + (rel @ swap) * uy.
-    dv = np.zeros((2 * t, 2))
-    dv[2 * (t - 1):, :], dv[2 * (t - 2): 2 * (t - 1), :] = np.eye(2), -np.eye(2)
-    v = g.op("MatMul", flat, g.const(dv, "last_step"))  # (n, 2)
+    v = g.op("MatMul", flat, g.const(velocity_map(t, c.velocity_steps), "velocity"))  # (n, 2)
     speed = g.op("Sqrt", g.op("ReduceSumSquare", v, g.const([1]), keepdims=1))
     tiny = g.const(np.array(1e-6))
     axes = g.op("Where", g.op("Greater", speed, tiny), g.op("Div", v, g.op("Max", speed, tiny)),
@@ -239,8 +245,7 @@ def interaction_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarra
     x_flat, axes = frame.flat, frame.axes
     sel = np.zeros((2 * t, 4))  # x_flat @ sel = pv
     sel[2 * (t - 1):, :2] = np.eye(2) / rng
-    sel[2 * (t - 1):, 2:] = np.eye(2) * c.interaction_step_scale
-    sel[2 * (t - 2): 2 * (t - 1), 2:] = -np.eye(2) * c.interaction_step_scale
+    sel[:, 2:] = velocity_map(t, c.velocity_steps) * c.interaction_step_scale
     w_phi = _np(model.inter_phi.weight).T  # (4, H) on local [px, py, vx, vy]
     # local = (d . u, d . left), left = (-uy, ux): x-parts ux dx + uy dy, y-parts ux dy - uy dx.
     w_a = np.zeros((4, hid))  # coefficient of ux
@@ -279,9 +284,7 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     c = model.config
     t, leaky, rng = c.t_in, c.negative_slope, c.interaction_range
     nb = frame.neighbours
-    sel = np.zeros((2 * t, 2))  # flat @ sel = last step x scale
-    sel[2 * (t - 1):] = np.eye(2) * c.interaction_step_scale
-    sel[2 * (t - 2): 2 * (t - 1)] = -np.eye(2) * c.interaction_step_scale
+    sel = velocity_map(t, c.velocity_steps) * c.interaction_step_scale  # flat @ sel = velocity x scale
     step = g.op("MatMul", frame.flat, g.const(sel, "pair_step"))  # (n, 2)
     d_step = g.op("Sub", g.op("Gather", step, nb.index, axis=0), g.op("Unsqueeze", step, g.const([1])))  # (n, K, 2)
     # [offset / range, relative step] (n, K, 4): the offsets come in exact (runtime, float64), never from
@@ -403,20 +406,22 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
     cumsum = np.zeros((n_out, n_out))
     for i in range(n_out):
         cumsum[i, i % 2::2][i // 2:] = 1.0
-    ramp = np.zeros((2 * t, n_out))
-    if c.cv_residual:
+    ramp = np.zeros((2 * t, n_out))  # flat (network frame) @ ramp: constant velocity over velocity_steps
+    if c.cv_residual and not c.kinematic_choice:
         for k in range(c.t_out):
-            ramp[2 * (t - 1): 2 * t, 2 * k: 2 * k + 2] += (k + 1) * np.eye(2)
-            ramp[2 * (t - 2): 2 * (t - 1), 2 * k: 2 * k + 2] -= (k + 1) * np.eye(2)
+            ramp[:, 2 * k: 2 * k + 2] = (k + 1) * velocity_map(t, c.velocity_steps)
     if c.output_activation:  # gate the 256 inputs, so that the bias and the activation fuse into the product
         steps = g.gemm(g.op("Mul", gated, spatial), w_d, b_d, act="LeakyRelu", name="conv_d", alpha=leaky)
     else:  # the cumulative sum folds into the conv
         offsets = g.op("Mul", g.op("MatMul", gated, g.const(w_d @ cumsum, "conv_d")), spatial)
         b_off = b_d @ cumsum
+    base = kinematic_base(g, model, frame, g.op("Mul", gated, spatial)) if c.kinematic_choice else None
     if frame.axes is None:  # offsets are in world axes: future = offsets + last position (src is x_flat)
         if c.output_activation:
-            return g.gemm(steps, cumsum, c=g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end")))
-        return g.op("Add", offsets, g.gemm(x_flat, pre @ ramp + to_end, b_off, name="to_end"))
+            future = g.gemm(steps, cumsum, c=g.op("MatMul", x_flat, g.const(pre @ ramp + to_end, "to_end")))
+        else:
+            future = g.op("Add", offsets, g.gemm(x_flat, pre @ ramp + to_end, b_off, name="to_end"))
+        return future if base is None else g.op("Add", future, base)
     if c.output_activation:
         offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
         if c.cv_residual:
@@ -425,6 +430,8 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
         offsets = g.op("Add", offsets, g.gemm(src, pre @ ramp, b_off, name="cv"))
     else:
         offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))
+    if base is not None:
+        offsets = g.op("Add", offsets, base)
     # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy + last position.
     swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
     for k in range(c.t_out):
@@ -436,6 +443,21 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
                    g.op("MatMul", frame.axes_out, g.const(spread_out, "spread")))  # (n, 2 n_out)
     return g.gemm(rotated, np.concatenate([np.eye(n_out), np.eye(n_out)]),
                   c=g.op("MatMul", x_flat, g.const(to_end, "to_end")))
+
+
+def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) -> str:
+    """`Pishgu.kinematic_base` with a kinematic choice: (n, 2 T_out) offsets in the network frame.
+
+    Every candidate is linear in the track, so all of them come from one product of the frame's coordinates
+    (C candidates side by side); the softmax weights (n, 1, C) then mix them in one batched product."""
+    c = model.config
+    n_out, maps = 2 * c.t_out, _np(model.kinematics)  # (C, T_out, T_in)
+    flat_maps = np.concatenate([np.kron(m.T, np.eye(2)) for m in maps], 1)  # (2 T_in, C * 2 T_out)
+    candidates = g.reshape(g.op("MatMul", frame.src, g.const(frame.pre @ flat_maps, "kinematics")),
+                           [-1, len(maps), n_out])
+    logits = g.gemm(features, _np(model.choice.weight).T, _np(model.choice.bias), name="choice")
+    weights = g.op("Unsqueeze", g.op("Softmax", logits, axis=-1), g.const([1]))  # (n, 1, C)
+    return g.reshape(g.op("MatMul", weights, candidates), [-1, n_out])
 
 
 def _model(g: _Graph, config: PishguConfig, outputs: dict) -> onnx.ModelProto:

@@ -75,6 +75,12 @@ class TrainOptions:
     aug_scale: float = field(default=0.0, metadata=_help("random scale 1 +- S"))
     aug_translate: float = field(default=0.0, metadata=_help("random shift sigma"))
     aug_noise: float = field(default=0.0, metadata=_help("input noise sigma"))
+    aug_noise_max: float = field(default=0.0, metadata=_help(
+        "per scene, extra input noise of a sigma drawn uniformly in [0, this] (clean and tracker-like inputs)"))
+    aug_noise_corr: float = field(default=0.0, metadata=_help(
+        "AR(1) coefficient of the input noise along time (0 = white; jitter that lasts a few steps)"))
+    aug_smooth: float = field(default=0.0, metadata=_help(
+        "per scene, Gaussian time smoothing of the whole window, width uniform in [0, this] steps"))
     loss: str = field(default="l2", metadata=_help(
         "l2: mean L2 displacement (ADE); l2sum: summed over steps; mse; smoothl1", choices=LOSSES))
     huber_beta: float = field(default=0.1, metadata=_help("beta of smoothl1"))
@@ -106,7 +112,8 @@ class TrainOptions:
         if unknown:
             raise ValueError(f"augment: unknown part(s) {sorted(unknown)}; use rotate, reflect or none")
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
-                       translate=self.aug_translate, noise=self.aug_noise)
+                       translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
+                       noise_corr=self.aug_noise_corr, smooth=self.aug_smooth)
 
 
 # --------------------------------------------------------------------------------------------
@@ -135,79 +142,98 @@ def _sgan_union(paths: List[Path], dom: Domain) -> Windows:
     return concat_windows([sgan_windows(p, dom.t_in, dom.t_out) for p in paths])
 
 
+def _eth_ucy(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Windows], str]:
+    if split not in ETH_UCY_SPLITS:
+        raise ValueError(f"--split must be one of {ETH_UCY_SPLITS} for eth_ucy, got {split!r}")
+    dom = get_domain(split)
+    sets = {p: sgan_windows(root / "eth_ucy" / split / p, dom.t_in, dom.t_out) for p in ("train", "val", "test")}
+    return dom, sets, (f"ETH/UCY (Social-GAN release) leave-one-out split {split}: train on eth_ucy/{split}/train, "
+                       f"select on eth_ucy/{split}/val, test on eth_ucy/{split}/test")
+
+
+def _us101(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Windows], str]:
+    dom = get_domain("us101")
+    sets = {p: us101_windows(root / US101_CSV, split=p, t_in=dom.t_in, t_out=dom.t_out)
+            for p in ("train", "val", "test")}
+    return dom, sets, ("NGSIM US-101 as converted by CommonRoad (us101_scenarios.csv), split by scenario: 18 train, "
+                       "4 val (US101-6/18/25/29), 5 test (US101-4/10/13/21/27) scenarios; 15 -> 25 steps at 10 Hz, "
+                       "windows every 5 steps")
+
+
+def _pedestrian(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Windows], str]:
+    """Train on every ETH/UCY scene's _train file plus the extra sets, select on the ETH/UCY _val files; a held-out
+    extra set (leave-one-data-set-out) is the test set; with none held out there is no test of record."""
+    if split not in (None, "all") + EXTRA_PEDESTRIAN_SETS:
+        raise ValueError(f"--split must be all or a held-out set of {EXTRA_PEDESTRIAN_SETS}, got {split!r}")
+    dom = get_domain("pedestrian")
+    held = None if split in (None, "all") else split
+    kept = [s for s in EXTRA_PEDESTRIAN_SETS if s != held]
+    extra = [root / "extra" / "pedestrian" / s for s in kept]
+    sets = {"train": _sgan_union(eth_ucy_files(root, "train") + extra, dom),
+            "val": _sgan_union(eth_ucy_files(root, "val"), dom)}
+    if held:
+        sets["test"] = sgan_windows(root / "extra" / "pedestrian" / held, dom.t_in, dom.t_out)
+    return dom, sets, ("general pedestrian model: train on every ETH/UCY scene's _train file + extra/pedestrian/"
+                       f"{{{','.join(kept)}}}, select on the ETH/UCY _val files"
+                       + (f", test on the held-out data set extra/pedestrian/{held}" if held else ""))
+
+
+# openacc has ~26k platoon scenes, 6x the other three roads together: its training part is thinned to this many
+# scenes, evenly over its files, so it weighs about as much as US-101; a held-out openacc is scored whole.
+OPENACC_TRAIN_SCENES = 700
+OPENACC_VAL_SCENES = 100
+
+
+def _road_parts(root: Path, road: str, dom: Domain) -> Dict[str, Windows]:
+    """A vehicle source's "train" and "val" parts (for the folds that train on it) and "all" (held out).
+
+    US-101: its train / val scenarios (held out: both; its test scenarios are never used here). The arterials:
+    every file but the last / the last. openacc: every 10th file validates; both parts thinned (above)."""
+    if road == "us101":
+        part = {p: us101_windows(root / US101_CSV, split=p, t_in=dom.t_in, t_out=dom.t_out) for p in ("train", "val")}
+        return {**part, "all": concat_windows([part["train"], part["val"]])}
+    files = sorted((root / "extra" / "vehicle" / road).glob("*.csv"))
+    if not files:
+        raise ValueError(f"no vehicle CSVs under {root / 'extra' / 'vehicle' / road}")
+    windows = [vehicle_windows(f, dom.t_in, dom.t_out) for f in files]
+    if road == "openacc":
+        val = [i % 10 == 9 for i in range(len(files))]
+        parts = {"train": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if not v]),
+                                           OPENACC_TRAIN_SCENES),
+                 "val": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if v]), OPENACC_VAL_SCENES)}
+    else:
+        parts = {"train": concat_windows(windows[:-1]), "val": windows[-1]}
+    return {**parts, "all": concat_windows(windows)}
+
+
+def _vehicle(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Windows], str]:
+    """Leave-one-road-out over VEHICLE_ROADS; with none held out the US-101 test scenarios are the test set."""
+    if split not in (None, "all") + VEHICLE_ROADS:
+        raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
+    dom = get_domain("vehicle")
+    held = None if split in (None, "all") else split
+    kept = [r for r in VEHICLE_ROADS if r != held]
+    parts = {r: _road_parts(root, r, dom) for r in kept}
+    sets = {p: concat_windows([parts[r][p] for r in kept]) for p in ("train", "val")}
+    sets["test"] = (_road_parts(root, held, dom)["all"] if held else
+                    us101_windows(root / US101_CSV, split="test", t_in=dom.t_in, t_out=dom.t_out))
+    return dom, sets, (f"general vehicle model: train and select on {', '.join(kept)} (US-101: train / val scenarios; "
+                       "arterials: all files but the last / the last; openacc: 9 in 10 files / the rest, thinned to "
+                       f"{OPENACC_TRAIN_SCENES} / {OPENACC_VAL_SCENES} scenes), test on "
+                       + (f"the held-out road {held} (whole; US-101: its train + val scenarios)" if held
+                          else "the US-101 test scenarios"))
+
+
+DATASETS = {"eth_ucy": _eth_ucy, "us101": _us101, "pedestrian": _pedestrian, "vehicle": _vehicle}
+
+
 def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
               max_scenes: Optional[int] = None) -> Tuple[Domain, Dict[str, Windows], str]:
-    """(Domain, {"train", "val", "test": Windows}, description of the data).
-
-    ``pedestrian``: the general model. Train on every ETH/UCY scene's ``_train`` file plus the extra
-    pedestrian sets, select the epoch on the ETH/UCY ``_val`` files; ``split`` names an extra set to
-    hold out (leave-one-data-set-out: it is then the test set and absent from training), or None
-    (``all``) to train on everything, with the ETH/UCY ``_val`` files as the only test of record.
-    """
-    data_root = Path(data_root)
-    if domain == "eth_ucy":
-        if split not in ETH_UCY_SPLITS:
-            raise ValueError(f"--split must be one of {ETH_UCY_SPLITS} for eth_ucy, got {split!r}")
-        dom = get_domain(split)
-        base = data_root / "eth_ucy" / split
-        sets = {p: sgan_windows(base / p, dom.t_in, dom.t_out) for p in ("train", "val", "test")}
-        desc = (f"ETH/UCY (Social-GAN release) leave-one-out split {split}: train on "
-                f"eth_ucy/{split}/train, select on eth_ucy/{split}/val, test on eth_ucy/{split}/test")
-    elif domain == "us101":
-        dom = get_domain("us101")
-        csv = data_root / US101_CSV
-        sets = {p: us101_windows(csv, split=p, t_in=dom.t_in, t_out=dom.t_out)
-                for p in ("train", "val", "test")}
-        desc = ("NGSIM US-101 as converted by CommonRoad (us101_scenarios.csv), split by scenario: "
-                "18 train, 4 val (US101-6/18/25/29), 5 test (US101-4/10/13/21/27) scenarios; "
-                "15 -> 25 steps at 10 Hz, windows every 5 steps")
-    elif domain == "pedestrian":
-        if split not in (None, "all") + EXTRA_PEDESTRIAN_SETS:
-            raise ValueError(f"--split must be all or a held-out set of {EXTRA_PEDESTRIAN_SETS}, got {split!r}")
-        dom = get_domain("pedestrian")
-        held = None if split in (None, "all") else split
-        extra = [data_root / "extra" / "pedestrian" / s for s in EXTRA_PEDESTRIAN_SETS if s != held]
-        sets = {"train": _sgan_union(eth_ucy_files(data_root, "train") + extra, dom),
-                "val": _sgan_union(eth_ucy_files(data_root, "val"), dom)}
-        if held:  # with nothing held out there is no test of record: its transfer is what LODO measured
-            sets["test"] = sgan_windows(data_root / "extra" / "pedestrian" / held, dom.t_in, dom.t_out)
-        desc = ("general pedestrian model: train on every ETH/UCY scene's _train file + extra/pedestrian/"
-                f"{{{','.join(s for s in EXTRA_PEDESTRIAN_SETS if s != held)}}}, select on the ETH/UCY _val files"
-                + (f", test on the held-out data set extra/pedestrian/{held}" if held else ""))
-    elif domain == "vehicle":
-        if split not in (None, "all") + VEHICLE_ROADS:
-            raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
-        dom = get_domain("vehicle")
-        held = None if split in (None, "all") else split
-        parts = {"train": [], "val": []}
-        csv = data_root / US101_CSV
-        if held != "us101":
-            parts["train"].append(us101_windows(csv, split="train", t_in=dom.t_in, t_out=dom.t_out))
-            parts["val"].append(us101_windows(csv, split="val", t_in=dom.t_in, t_out=dom.t_out))
-        for road in EXTRA_VEHICLE_SETS:
-            if road == held:
-                continue
-            files = sorted((data_root / "extra" / "vehicle" / road).glob("*.csv"))
-            for f in files:  # each arterial's last scene validates
-                parts["val" if f == files[-1] else "train"].append(vehicle_windows(f, dom.t_in, dom.t_out))
-        sets = {k: concat_windows(v) for k, v in parts.items()}
-        if held == "us101":  # the unseen road: US-101's train and val scenarios (its test split stays unseen)
-            sets["test"] = concat_windows([us101_windows(csv, split=p, t_in=dom.t_in, t_out=dom.t_out)
-                                           for p in ("train", "val")])
-        elif held:
-            sets["test"] = vehicle_windows(data_root / "extra" / "vehicle" / held, dom.t_in, dom.t_out)
-        else:
-            sets["test"] = us101_windows(csv, split="test", t_in=dom.t_in, t_out=dom.t_out)
-        desc = ("general vehicle model: train on " + " + ".join(
-            ([] if held == "us101" else ["US-101 train scenarios"]) + [f"extra/vehicle/{r} (all but its last scene)"
-                                                                       for r in EXTRA_VEHICLE_SETS if r != held])
-            + ", select on " + " + ".join(([] if held == "us101" else ["US-101 val scenarios"])
-                                          + [f"the last scene of {r}" for r in EXTRA_VEHICLE_SETS if r != held])
-            + (f", test on the held-out road {held}" if held else ", test on the US-101 test scenarios"))
-    else:
-        raise ValueError(f"domain must be eth_ucy, us101, pedestrian or vehicle, got {domain!r}")
-    sets = {k: subsample_scenes(v, max_scenes) for k, v in sets.items()}
-    return dom, sets, desc
+    """(Domain, {"train", "val", "test": Windows}, description of the data) of a domain in :data:`DATASETS`."""
+    if domain not in DATASETS:
+        raise ValueError(f"domain must be one of {tuple(DATASETS)}, got {domain!r}")
+    dom, sets, desc = DATASETS[domain](Path(data_root), split)
+    return dom, {k: subsample_scenes(v, max_scenes) for k, v in sets.items()}, desc
 
 
 # --------------------------------------------------------------------------------------------
@@ -416,7 +442,8 @@ def make_spec(o: TrainOptions, model: Pishgu, dom: Domain, domain_arg: str, spli
     elif domain_arg in ("pedestrian", "vehicle"):
         dataset = "bird's-eye ground plane, metres"
         src = ("ETH/UCY training files and the extra pedestrian sets" if domain_arg == "pedestrian" else
-               "NGSIM US-101 train scenarios (CommonRoad) and the NGSIM Lankershim and Peachtree arterials")
+               "NGSIM US-101 train scenarios (CommonRoad), the NGSIM Lankershim and Peachtree arterials and the "
+               "OpenACC test-track platoons")
         src += f" except {split} (held out)" if split not in (None, "all") else ""
     else:
         dataset = "CommonRoad US-101 local frame, metres"
@@ -457,7 +484,7 @@ def _flag(f) -> str:
 def add_cli(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a Pishgu model and export it to ONNX",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--domain", required=True, choices=["eth_ucy", "us101", "pedestrian", "vehicle"])
+    p.add_argument("--domain", required=True, choices=list(DATASETS))
     p.add_argument("--split", choices=[*ETH_UCY_SPLITS, "all", *EXTRA_PEDESTRIAN_SETS, *VEHICLE_ROADS],
                    help="eth_ucy: the leave-one-out split; pedestrian / vehicle: the data set held out (or all)")
     p.add_argument("--data-root", default=str(DEFAULT_DATA), help="folder holding eth_ucy/ and "

@@ -45,7 +45,7 @@ DOMAINS: Dict[str, Domain] = {
     "vehicle": Domain("vehicle", **_VEH),
 }
 EXTRA_PEDESTRIAN_SETS = ("dut", "wildtrack", "edinburgh", "citr")  # ../shared/data/extra/pedestrian/<set>
-EXTRA_VEHICLE_SETS = ("lankershim", "peachtree")  # ../shared/data/extra/vehicle/<set>
+EXTRA_VEHICLE_SETS = ("lankershim", "peachtree", "openacc")  # ../shared/data/extra/vehicle/<set>
 ETH_UCY_SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 
 

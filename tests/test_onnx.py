@@ -7,7 +7,7 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 from export.model import Pishgu, PishguConfig, count_parameters  # noqa: E402
-from export.onnx_export import export  # noqa: E402
+from export.onnx_export import build_graph, compare, export  # noqa: E402
 from pishgu_edge import ModelSpec, Predictor  # noqa: E402
 
 SIZES = (1, 2, 3, 17, 158, 248, 1024)
@@ -47,8 +47,14 @@ def _trained_looking(config, seed=0):
     PishguConfig.edge(15, 25, neighbour_radius=30.0, max_neighbours=8),
     PishguConfig.edge(8, 12, speed_floor=0.1, interaction=8, neighbour_radius=4.0, max_neighbours=4),
     PishguConfig(frame="heading", speed_floor=0.2, output_activation=True),
+    PishguConfig.edge(15, 25, velocity_steps=4, interaction=8, neighbour_radius=30.0, max_neighbours=8),
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,cv8,ca4", interaction=8, speed_floor=0.2,
+                      neighbour_radius=30.0, max_neighbours=8),
+    PishguConfig(frame="last", cv_residual=True, velocity_steps=3, kinematic_choice="cv2,ca2"),
+    PishguConfig(frame="heading", cv_residual=True, output_activation=True, velocity_steps=2,
+                 kinematic_choice="cv7,ca3"),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
-                 f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}")
+                 f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
@@ -73,7 +79,7 @@ def test_export_matches_torch_for_every_n(tmp_path, config):
     with torch.no_grad():
         want = model(torch.from_numpy(x)).numpy()
     assert np.allclose(predictor.predict(x), want, atol=1e-4)
-    if not config.interaction:
+    if not config.interaction and not config.kinematic_choice:
         assert count_parameters(model) in (107_905, 132_759)
     else:
         assert count_parameters(model) <= 150_000
@@ -201,3 +207,34 @@ def test_bundled_own_models_rebuild_from_their_weights(tmp_path, name):
     for frame in synthetic_frames(model_domain(shipped.spec), [3, 90], np.random.default_rng(2)):
         want = shipped.predict(frame)
         assert np.abs(rebuilt.predict(frame) - want).max() <= 1e-5 * max(1.0, float(np.abs(want).max()))
+
+
+def test_the_kinematic_choice_mixes_the_runtimes_baselines():
+    """With the residual at zero, a kinematic-choice model predicts a convex mix of pishgu_edge's baselines, and a
+    choice layer that favours one candidate reproduces that baseline."""
+    from pishgu_edge.metrics import baseline_predict
+
+    config = PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv8,ca4", residual_scale=0.0)
+    model = _trained_looking(config)
+    torch.nn.init.zeros_(model.choice.weight)
+    with torch.no_grad():
+        model.choice.bias.copy_(torch.tensor([0.0, 40.0, 0.0]))  # softmax ~ (0, 1, 0)
+    t = torch.arange(15, dtype=torch.float32)[:, None]
+    x = torch.cat([t * 1.2 + 0.03 * t * t, 0.5 * t + torch.randn(15, 1) * 0.05], 1)[None].repeat(3, 1, 1)
+    x = x + torch.randn(3, 1, 2) * 5
+    want = baseline_predict("cv8", x.numpy(), 25)
+    np.testing.assert_allclose(model(x).detach().numpy(), want, atol=2e-4)
+    proto = build_graph(model)
+    assert compare(model, proto, sizes=(1, 3))["rel"] < 1e-4
+
+
+def test_options_that_depend_on_t_in_are_checked_with_the_model():
+    with pytest.raises(ValueError, match="velocity_steps"):
+        Pishgu(PishguConfig.edge(8, 12, velocity_steps=8))
+    with pytest.raises(ValueError, match="does not fit"):
+        Pishgu(PishguConfig.edge(8, 12, kinematic_choice="cv1,ca4"))
+    for bad in ("cv1,cv1", "cv1,xx2"):
+        with pytest.raises(ValueError):
+            PishguConfig.edge(8, 12, kinematic_choice=bad)
+    with pytest.raises(ValueError, match="cv_residual"):
+        PishguConfig.paper(8, 12).__class__(kinematic_choice="cv2")

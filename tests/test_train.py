@@ -6,6 +6,7 @@ ETH/UCY variant uses a few scenes of ../shared and skips cleanly when it is abse
 import argparse
 import json
 import math
+import shlex
 from dataclasses import replace
 from pathlib import Path
 
@@ -213,7 +214,7 @@ def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     expected = {f.name for f in train.fields(train.TrainOptions)} - {"model"}
     expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out", "residual_scale"}
     assert expected | {"shrink"} <= flags  # residual_scale is set at export (--shrink), not trained with
-    again = parser.parse_args(command.split()[3:])
+    again = parser.parse_args(shlex.split(command)[3:])
     assert train.options_from_args(again) == replace(o, threads=1)
 
 
@@ -238,3 +239,27 @@ def test_a_local_model_exports_with_its_graph_facts_in_the_card(synth_sets, tmp_
     card = Predictor(tmp_path / "local.onnx").spec  # loads only if the card says what the graph needs
     assert (card.neighbour_radius, card.max_neighbours, card.translation_invariant) == (4.0, 5, True)
     assert card.metrics["val"]["ade"] == pytest.approx(spec.metrics["val"]["ade"])
+
+
+def test_time_smoothing_keeps_steady_tracks_and_damps_jitter():
+    from export.data import jitter, smooth_in_time
+
+    t = torch.arange(40, dtype=torch.float32)[:, None]
+    line = torch.cat([1.3 * t, -0.4 * t], 1)[None].repeat(3, 1, 1)
+    torch.testing.assert_close(smooth_in_time(line, torch.tensor([0.0, 1.0, 2.0]), 6), line, atol=1e-4, rtol=0)
+    g = torch.Generator().manual_seed(0)
+    noisy = line + 0.1 * jitter(line.shape, 0.0, g, torch.float32)
+    smoothed = smooth_in_time(noisy, torch.tensor([0.0, 1.0, 2.0]), 6)
+    err = (smoothed - line).square().mean((1, 2)).sqrt()
+    assert torch.equal(smoothed[0], noisy[0]) and err[2] < err[1] < 0.6 * err[0]
+    corr = jitter((4000, 15, 2), 0.8, g, torch.float32)
+    assert abs(float(corr.std()) - 1) < 0.05 and abs(float((corr[:, 1:] * corr[:, :-1]).mean()) - 0.8) < 0.05
+
+
+def test_noise_level_is_drawn_per_scene():
+    w = synthetic(40, 2)
+    b = full_batch(w)
+    a = Augment(rotate=False, reflect=False, noise_max=0.2)(b, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a.fut, b.fut)  # targets stay clean
+    per_scene = torch.stack([(a.obs - b.obs)[b.frame_index == f].std() for f in range(b.n_frames)])
+    assert per_scene.max() > 0.12 and per_scene.min() < 0.06 and per_scene.max() < 0.25
