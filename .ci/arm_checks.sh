@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # ARM (Jetson) checks, for .ci/run: as root on an x86-64 (or arm64) Debian machine.
-#   1. jetson/check_wheels.sh  numpy/onnxruntime resolve as aarch64 wheels (image, JetPack 5/6)
+#   1. jetson/check_wheels.sh  numpy/onnxruntime/scipy resolve as aarch64 wheels (image, JetPack 5/6)
 #   2. jetson/qemu_smoke.sh    the installed project predicts on aarch64 under qemu, agreeing
 #                              with x86 (cached arm64 tree in /var/cache/pishgu-edge-arm64)
 # Both run at once (one waits on the network, the other on the CPU), each under `timeout`.

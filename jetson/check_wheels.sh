@@ -7,14 +7,15 @@
 # Targets:
 #   image  Dockerfile.jetson: python:3.11-slim-bookworm, CPython 3.11, glibc 2.36
 #   jp5    JetPack 5.x (L4T r35, Ubuntu 20.04): CPython 3.8, glibc 2.31. onnxruntime 1.19.2 is
-#          the newest release with cp38 wheels and numpy 1.24.4 the newest numpy for 3.8: the
+#          the newest release with cp38 wheels, numpy 1.24.4 the newest numpy and scipy 1.10.1 the
+#          newest scipy for 3.8: the
 #          project's own requirements must resolve to wheels there, and those pins must too.
 #   jp6    JetPack 6.x (L4T r36, Ubuntu 22.04): CPython 3.10, glibc 2.35
 # (JetPack 4 / Ubuntu 18.04 ships Python 3.6, which onnxruntime>=1.16 does not support: on a
 # Nano with JetPack 4 use the container.)
 #
 # Requirements come from pyproject.toml's [project].dependencies (default: numpy,
-# onnxruntime>=1.16). Prints the wheel file names that resolved, then PASS/FAIL lines; exits
+# onnxruntime>=1.16, scipy>=1.7). Prints the wheel file names that resolved, then PASS/FAIL lines; exits
 # non-zero on any failure.
 set -Eeuo pipefail
 
@@ -39,7 +40,7 @@ with open(sys.argv[1], "rb") as f:
 EOF
   )
 fi
-((${#REQS[@]})) || REQS=(numpy "onnxruntime>=1.16")
+((${#REQS[@]})) || REQS=(numpy "onnxruntime>=1.16" "scipy>=1.7")
 
 platforms() {  # manylinux tags a glibc 2.$1 aarch64 system accepts, newest first
   local max=$1 m
@@ -78,7 +79,7 @@ check() {
       *) bad=1; echo "    ^ not an aarch64 or pure-Python wheel" ;;
     esac
   done
-  for f in numpy onnxruntime; do
+  for f in numpy onnxruntime scipy; do  # scipy: the neighbour search's k-d tree
     if ! compgen -G "$dir/$f-*aarch64*.whl" >/dev/null; then
       bad=1; echo "    no aarch64 wheel of $f"
     fi
@@ -87,7 +88,8 @@ check() {
     echo "FAIL wheels $name"
     return 1
   else
-    echo "PASS wheels $name: numpy $(version_of "$name" numpy), onnxruntime $(version_of "$name" onnxruntime)"
+    echo "PASS wheels $name: numpy $(version_of "$name" numpy), onnxruntime $(version_of "$name" onnxruntime)," \
+      "scipy $(version_of "$name" scipy)"
   fi
 }
 
@@ -99,7 +101,7 @@ echo "requirements (pyproject.toml): ${REQS[*]}"
 TARGETS=(
   "image 3.11 36"
   "jp5 3.8 31"
-  "jp5-pins 3.8 31 numpy==1.24.4 onnxruntime==1.19.2"
+  "jp5-pins 3.8 31 numpy==1.24.4 onnxruntime==1.19.2 scipy==1.10.1"
   "jp6 3.10 35"
 )
 PIDS=()
@@ -117,10 +119,11 @@ done
 if [[ -d $TMP/jp5 ]]; then
   ort=$(version_of jp5 onnxruntime)
   np=$(version_of jp5 numpy)
-  if [[ $ort == 1.19.2 && $np == 1.24.4 ]]; then
-    echo "PASS jp5 newest cp38: onnxruntime $ort, numpy $np (as expected for JetPack 5)"
+  sp=$(version_of jp5 scipy)
+  if [[ $ort == 1.19.2 && $np == 1.24.4 && $sp == 1.10.1 ]]; then
+    echo "PASS jp5 newest cp38: onnxruntime $ort, numpy $np, scipy $sp (as expected for JetPack 5)"
   else
-    echo "NOTE jp5 newest cp38: onnxruntime ${ort:-?}, numpy ${np:-?} (expected 1.19.2 / 1.24.4)"
+    echo "NOTE jp5 newest cp38: onnxruntime ${ort:-?}, numpy ${np:-?}, scipy ${sp:-?} (expected 1.19.2 / 1.24.4 / 1.10.1)"
   fi
 fi
 

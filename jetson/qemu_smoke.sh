@@ -17,9 +17,9 @@
 #      unmounts binfmt_misc when it was the one that set them up, removes its work tree.
 #
 # Routes (venvs in the tree):
-#   current  pyproject.toml's [project].dependencies (numpy, onnxruntime>=1.16), newest aarch64
+#   current  pyproject.toml's [project].dependencies (numpy, onnxruntime>=1.16, scipy>=1.7), newest aarch64
 #            wheels: what Dockerfile.jetson installs.
-#   jp5      the same pinned to numpy==1.24.4 + onnxruntime==1.19.2: the newest releases with cp38
+#   jp5      the same pinned to numpy==1.24.4 + onnxruntime==1.19.2 + scipy==1.10.1: the newest releases with cp38
 #            wheels, i.e. what JetPack 5 (Ubuntu 20.04, Python 3.8) can run, here on Debian's
 #            Python 3.11: Debian has no arm64 Python 3.8 (bookworm ships 3.11 only, bullseye
 #            3.9), and no registry reachable from here ships one, so the Python 3.8 *interpreter*
@@ -58,7 +58,7 @@ set -Eeuo pipefail
 RECIPE=3  # bump to force a rebuild of every cached tree
 SUITE=bookworm
 INCLUDE=python3,python3-venv,ca-certificates
-JP5_PINS="numpy==1.24.4 onnxruntime==1.19.2"
+JP5_PINS="numpy==1.24.4 onnxruntime==1.19.2 scipy==1.10.1"
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 REPO=$(cd "$HERE/.." && pwd)
@@ -310,7 +310,7 @@ host_pip_conf() {
 # ---------------------------------------------------------------- the cached tree
 BREQ=$(pyproject build) || die "cannot read [build-system] of $SRC/pyproject.toml"
 DEPS=$(pyproject deps) || die "cannot read [project].dependencies of $SRC/pyproject.toml"
-[[ -n $DEPS ]] || DEPS="numpy onnxruntime>=1.16"
+[[ -n $DEPS ]] || DEPS="numpy onnxruntime>=1.16 scipy>=1.7"
 # current: the project's runtime dependencies as declared, newest wheels (= the image);
 # jp5: the same, pinned to the newest releases that have cp38 wheels (JetPack 5).
 declare -A ROUTE_REQS=([current]="$DEPS" [jp5]="$DEPS $JP5_PINS")
@@ -424,7 +424,7 @@ say "emulated CPU: ${QEMU_CPU:-native} ($(in_tree "$TREE" uname -m)); routes run
 run_route() {
   local r=$1 t_r=$SECONDS t=$SECONDS v=/opt/venv-$1 log=$WORK/$1.log src=/src/$1/pishgu-edge
   lap() { LAP="$((SECONDS - t)) s"; t=$SECONDS; }
-  echo "---- route $r: $(grep -iE '^(numpy|onnxruntime)==' "$TREE$v/pishgu-freeze.txt" | tr '\n' ' ')"
+  echo "---- route $r: $(grep -iE '^(numpy|onnxruntime|scipy)==' "$TREE$v/pishgu-freeze.txt" | tr '\n' ' ')"
   if ! in_tree "$TREE" "$v/bin/pip" install -q --no-deps --no-build-isolation --no-index "$src" >"$log" 2>&1; then
     sed 's/^/    /' "$log"
     echo "FAIL route $r: pip install --no-deps of the project"

@@ -8,7 +8,9 @@ apart from the package under test.
                                             Predictor(NAME).predict on every batch size in
                                             BATCHES; checks shape (n, 12, 2) and finiteness; and
                                             a BLOCKS_N frame with threads=2 (row blocks, each
-                                            with the rest as context) against one call
+                                            with the rest as context) against one call; and
+                                            RADIUS_MODEL on a TREE_N frame (neighbour lists by
+                                            scipy's k-d tree, checked against all pairs)
     smoke.py compare REF.npz OTHER.npz [--atol A] [--rtol R]
                                             element-wise agreement of two predict outputs
 
@@ -23,7 +25,9 @@ import numpy as np
 T_IN, T_OUT = 8, 12
 BATCHES = (1, 6)  # a lone pedestrian, and a small crowd (the graph has edges)
 BLOCKS_N = 160  # large enough for Predictor(threads=2) to split the frame into row blocks
-N_MAX = BLOCKS_N
+RADIUS_MODEL = "eth"  # a model with a neighbour radius: its lists come from scipy's k-d tree ...
+TREE_N = 300  # ... on frames of more than pishgu_edge.neighbours.DENSE_MAX subjects
+N_MAX = max(BLOCKS_N, TREE_N)
 DEFAULT_MODEL = "eth-paper"
 
 
@@ -49,6 +53,11 @@ def make_input(n=N_MAX):
 def _versions():
     parts = ["python " + platform.python_version(), "machine " + platform.machine(),
              "numpy " + np.__version__]
+    try:
+        import scipy
+        parts.append("scipy " + scipy.__version__)
+    except Exception as e:  # noqa: BLE001 - reported, and the neighbour step then fails
+        parts.append("scipy import failed: %r" % (e,))
     try:
         import onnxruntime as ort
         parts.append("onnxruntime " + ort.__version__)
@@ -86,7 +95,33 @@ def predict(inp, out, model):
         _fail("%s: differs from one call by %.3g" % (tag, diff))
     print("PASS %s: equals one call (max difference %.3g)" % (tag, diff))
     res["n%d" % BLOCKS_N], res["n%d_threads2" % BLOCKS_N] = whole, blocks
+    res["%s_n%d" % (RADIUS_MODEL, TREE_N)] = neighbours(x[:TREE_N])
     np.savez(out, **res)
+
+
+def neighbours(x):
+    """The k-d tree neighbour lists of a TREE_N frame against all pairs, and RADIUS_MODEL's prediction of it."""
+    from pishgu_edge import Predictor
+    from pishgu_edge.neighbours import neighbour_lists
+
+    p = Predictor(RADIUS_MODEL)
+    radius, k = p.spec.neighbour_radius, p.spec.max_neighbours
+    last = x[:, -1].astype(np.float64)
+    lists = neighbour_lists(last, radius, k)
+    tag = "%s neighbour lists n=%d on %s" % (RADIUS_MODEL, len(x), platform.machine())
+    for i in range(len(x)):  # the rule: the k smallest (squared distance, index) within the radius
+        d2 = np.square(last - last[i]).sum(-1)
+        near = np.flatnonzero(d2 < radius * radius)
+        near = near[near != i]
+        want = near[np.lexsort((near, d2[near]))][:k]
+        if sorted(lists[i][lists[i] >= 0].tolist()) != sorted(want.tolist()):
+            _fail("%s: subject %d has %s, expected %s" % (tag, i, lists[i].tolist(), want.tolist()))
+    print("PASS %s: the k nearest within %g for every subject" % (tag, radius))
+    y = np.asarray(p.predict(x))
+    if y.shape != (len(x), T_OUT, 2) or not np.all(np.isfinite(y)):
+        _fail("%s predict n=%d: shape %s or non-finite values" % (RADIUS_MODEL, len(x), y.shape))
+    print("PASS %s predict n=%d on %s: shape %s, finite" % (RADIUS_MODEL, len(x), platform.machine(), y.shape))
+    return y
 
 
 def compare(ref, other, atol, rtol):
