@@ -8,6 +8,7 @@ import onnxruntime as ort
 
 from . import registry
 from .card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
+from .checks import check_real_positions
 from .domains import DOMAINS
 from .errors import InputError, ModelError, PishguError
 from .neighbours import neighbour_lists, neighbour_offsets
@@ -27,6 +28,9 @@ SPLIT_MIN = 128
 # Rows the calling thread's first block leads by: about a pool thread's wake-up latency here (~65 us) at 158
 # subjects, the best of 0 to 32 measured.
 BLOCK_LEAD = 16
+# Default bound on the subjects of one call: above the densest plausible frame (140,000 pedestrians over
+# 300 m x 300 m, ~1 GB peak RSS, a few seconds), below what exhausts a small machine (1M: 4.6 GB, 19 s).
+MAX_SUBJECTS = 200_000
 
 
 def _providers(providers: Any) -> List[Any]:
@@ -131,7 +135,9 @@ class Predictor:
     radius use the threads in ``predict_frames`` only (groups of frames), a single frame runs on one
     core; other models get onnxruntime intra-op threads. ``max_speed``: reject frames whose median speed
     exceeds it (units per second; None = the model's domain default, ``float("inf")`` = off); the
-    stream restarts single tracks faster than it. ``providers``: onnxruntime execution providers
+    stream restarts single tracks faster than it. ``max_subjects``: the most subjects one call takes
+    (``predict``: the frame; ``predict_frames``: all its frames together, they run as one), an InputError
+    beyond it (default MAX_SUBJECTS, 200,000). ``providers``: onnxruntime execution providers
     (default CPU; ModelError for one this onnxruntime does not have). Every onnxruntime failure, at
     load or run, is a ModelError naming the file.
 
@@ -140,9 +146,12 @@ class Predictor:
     """
 
     def __init__(self, model: Union[str, Any] = "vehicle", threads: int = 1, max_speed: Optional[float] = None,
-                 providers: Optional[Sequence[str]] = None):
+                 providers: Optional[Sequence[str]] = None, max_subjects: int = MAX_SUBJECTS):
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ModelError(f"threads must be a positive integer, got {threads!r}")
+        if isinstance(max_subjects, bool) or not isinstance(max_subjects, int) or max_subjects < 1:
+            raise ModelError(f"max_subjects must be a positive integer, got {max_subjects!r}")
+        self.max_subjects = max_subjects
         path = registry.resolve(model)
         self.path, self.threads = path, threads
         where = f"model file {str(path)!r}"
@@ -205,6 +214,7 @@ class Predictor:
             array = positions
         else:
             expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
+            check_real_positions(positions, what)  # bools inside lists, complex, beyond +-COORD_LIMIT
             try:
                 array = np.asarray(positions)
             except Exception as e:  # ragged nested lists and the like
@@ -403,6 +413,7 @@ class Predictor:
             ids, frame = None, self._validate(positions, f"{where}positions")
         try:
             self._screen(frame, ids, f"{where}positions")
+            check_real_positions(frame, f"{where}positions")  # finite by now: within +-COORD_LIMIT
         except InputError as e:
             if not where or str(e).startswith(where):
                 raise
@@ -419,7 +430,13 @@ class Predictor:
         All subjects of one call form one frame (one graph): neighbours influence each other.
         """
         frame, ids = self._prepare(positions)
+        self._check_count(len(frame))
         return self._by_id(self._infer(frame), ids)
+
+    def _check_count(self, n: int) -> None:
+        if n > self.max_subjects:
+            raise InputError(f"{n} subjects in one call exceed this predictor's limit of {self.max_subjects} "
+                             "(Predictor(max_subjects=...))")
 
     def predict_frames(self, frames: Sequence[Union[np.ndarray, Mapping[Hashable, Any]]]) -> List[Any]:
         """Many independent frames at once: one result per frame, each what `predict(frame)` returns.
@@ -434,6 +451,7 @@ class Predictor:
         if not prepared:
             return []
         arrays = [frame for frame, _ in prepared]
+        self._check_count(sum(len(frame) for frame in arrays))
         if self.spec.neighbour_radius > 0:  # neighbour lists never cross frames: one call for all
             futures = self._run_frames(arrays)
         else:  # a fully connected graph per frame: one call per frame

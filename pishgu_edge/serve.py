@@ -47,6 +47,9 @@ __all__ = ["PishguDeployment", "build", "app_builder", "BATCH_SIZE_HEADER", "htt
 DEFAULT_MODEL = "eth"
 DEFAULT_MAX_BATCH_SIZE = 32
 DEFAULT_BATCH_WAIT_MS = 5.0
+# Subjects per request: far above a camera's frame, far below what would stall a replica's batch (a batch
+# beyond it in total is run frame by frame, each frame within it).
+MAX_SUBJECTS = 20_000
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
 # One frame's outcome inside a batch: (result, error, batch size); exactly one of result and error is set.
@@ -85,7 +88,7 @@ class PishguDeployment:
     sets the batching (B = 1: batching off) without restarting the replica."""
 
     def __init__(self, model: str = DEFAULT_MODEL, threads: int = 1, max_speed: Optional[float] = None):
-        self.predictor = Predictor(model, threads=threads, max_speed=max_speed)
+        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS)
         self.spec = self.predictor.spec
         self._card = json.loads(json.dumps(dataclasses.asdict(self.spec), default=str))
 
