@@ -60,9 +60,13 @@ Fresh results at the camera's rate (``retime=True``)
     (0.4 s at 2.5 Hz) old. With ``retime=True`` every update returns each track's last predicted
     path re-timed to the update's own timestamp: ``time`` is the timestamp, ``times`` are
     ``time + j / fps``, positions are interpolated linearly in time along the path from the
-    track's last window sample through its predicted points (extrapolated along the last
-    predicted step beyond the horizon). Tracks missing from the current model frame (occluded)
-    *coast* along their last prediction while their last detection is at most ``max_gap`` old;
+    track's last window sample through its predicted points, never extrapolated past them:
+    instants beyond the prediction's horizon hold its last predicted point (``age`` says how
+    many: the last ``ceil(age * fps)`` of a row). Tracks missing from the current model frame
+    (occluded)
+    *coast* along their last prediction while their last detection is at most ``max_gap`` old
+    and the update's own time is within that prediction's horizon (``age <= t_out / fps``):
+    a track whose prediction has run out is dropped from the result, whatever ``max_gap``;
     ``StreamResult.coasting`` marks them and ``StreamResult.age`` gives, per track, the seconds
     from the instant its prediction was made to ``time``. ``predict_fn`` still runs only when the
     ready set changes.
@@ -142,7 +146,8 @@ class StreamResult:
         observed: int64 ``(n,)``, real (not padded) samples in each window (``t_in``
             unless ``min_history < t_in``).
         coasting: bool ``(n,)``, True for a track missing from the current model frame whose
-            last prediction is carried on (``retime=True`` only; all False otherwise).
+            last prediction is carried on (``retime=True`` only, and only within that
+            prediction's horizon; all False otherwise).
         age: float64 ``(n,)``, seconds from the instant each track's prediction was made to
             ``time`` (0 unless ``retime=True``).
         restarted: tuple of the track ids this update restarted because a detection implied
@@ -333,7 +338,8 @@ class TrackStream:
         max_speed: units per second; a track whose detections imply more restarts (see
             "Implausible jumps" in the module notes). None or ``inf`` (default): no gate.
         retime: return every track's last prediction re-timed to each update's timestamp and
-            coast occluded tracks (see "Fresh results at the camera's rate").
+            coast occluded tracks, never past the prediction's horizon (see "Fresh results at
+            the camera's rate").
 
     Timestamps are seconds (any float clock: video time, ``time.monotonic()``, epoch).
     See the module docstring for the full semantics.
@@ -704,17 +710,20 @@ class TrackStream:
 
     def _retimed(self, u: float, K: int, t: float) -> StreamResult:
         """Every track's last prediction re-timed to the update's timestamp ``t`` (grid units u);
-        tracks not predicted at K coast while their last detection is within max_gap."""
+        tracks not predicted at K coast while their last detection is within max_gap and u within their
+        prediction's horizon; instants past the horizon hold the last predicted point (never extrapolated)."""
         cap = self._cap
         times = t + self._steps / self.fps
         sel = (self._pred_k[:cap] != _NO_SAMPLE) & (self._pred_serial[:cap] == self._serial[:cap]) \
-            & (self._last_u[:cap] >= u - self.max_gap * self.fps - _SNAP)
+            & (self._last_u[:cap] >= u - self.max_gap * self.fps - _SNAP) \
+            & (self._pred_k[:cap] >= u - self.t_out - _SNAP)  # the prediction has not run out
         slots = np.flatnonzero(sel)
         if not slots.size:
             return StreamResult(t, (), times, np.zeros((0, self.t_out, 2), np.float32), np.zeros(0, np.int64))
         k = self._pred_k[slots]
         q = (u - k)[:, None] + self._steps[None, :]  # (m, t_out): instants in grid steps after each prediction
-        i = np.minimum(np.floor(q).astype(np.int64), self.t_out - 1)  # beyond the horizon: the last step
+        q = np.minimum(q, self.t_out)  # beyond the horizon: its last predicted point, never extrapolated
+        i = np.minimum(np.floor(q).astype(np.int64), self.t_out - 1)
         path = self._pred_path[slots]
         rows = np.arange(slots.size)[:, None]
         a, b = path[rows, i], path[rows, i + 1]

@@ -738,7 +738,7 @@ def test_retimed_results_at_grid_points_equal_the_plain_ones_and_slide_between()
             # the plain path with the window's last sample in front, sampled at t + j / fps
             path = np.vstack([plain.history(tid)[1][-1], a[tid]]).astype(np.float64)
             grid = a.time + np.arange(T_OUT + 1) / FPS
-            q = (b.times - a.time) * FPS
+            q = np.minimum((b.times - a.time) * FPS, T_OUT)  # past the horizon: its last point, held
             i = np.minimum(np.floor(q).astype(int), T_OUT - 1)
             want = path[i] + (q - i)[:, None] * (path[i + 1] - path[i])
             np.testing.assert_allclose(b[tid], want, atol=1e-4)
