@@ -439,7 +439,9 @@ class Predictor:
                              "(Predictor(max_subjects=...))")
 
     def predict_frames(self, frames: Sequence[Union[np.ndarray, Mapping[Hashable, Any]]]) -> List[Any]:
-        """Many independent frames at once: one result per frame, each what `predict(frame)` returns.
+        """Many independent frames at once: one result per frame, each equal to what `predict(frame)` returns to
+        float32 rounding (not bit for bit: the frames share one onnxruntime call, whose kernels may group rows
+        differently; measured up to ~1e-6 m).
 
         Each frame is validated as `predict` does (an error names the frame). Models with bounded
         neighbourhoods run all frames in one onnxruntime call (the neighbour lists never cross frames).

@@ -11,7 +11,8 @@ Each replica holds one `Predictor`; concurrent requests (one frame each) are mer
   (the model card). Each ``/predict`` answer carries the size of the batch it ran in, in the header
   ``x-pishgu-batch-size``.
 - A Python handle: ``handle = serve.run(build("eth"))``, then ``handle.predict.remote(frame).result()``
-  returns what ``Predictor.predict(frame)`` returns (an `InputError` is raised the same way);
+  returns what ``Predictor.predict(frame)`` returns, to float32 rounding (the frame runs in a batch,
+  `Predictor.predict_frames`; an `InputError` is raised the same way);
   ``handle.card.remote().result()`` the card as a dict.
 
 `build` makes the application (local runs, tests, the CLI); `app_builder` is the same for
@@ -115,7 +116,8 @@ class PishguDeployment:
         return outcomes
 
     async def predict(self, frame: Any) -> Any:
-        """What ``Predictor.predict(frame)`` returns, computed in a batch with concurrent requests."""
+        """What ``Predictor.predict(frame)`` returns, to float32 rounding: computed in a batch with concurrent
+        requests (`Predictor.predict_frames`)."""
         result, error, _ = await self._predict_batch(frame)
         if error is not None:
             raise error
