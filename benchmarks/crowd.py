@@ -5,6 +5,9 @@
 Prints, measured in this process (interleaved rounds, median):
 - time per subject of a 5,000-pedestrian frame spread over 300 m x 300 m against a 158-subject frame at the
   same density (target <= 2x), and peak RSS of a fresh process that predicts the 5,000 frame (target <= 300 MB);
+- worst cases (issue 18): 40,000 co-located subjects (`np.zeros((40000, t_in, 2))`: time, target < 2 s, and peak
+  RSS of a fresh process, target < 300 MB) and 140,000 pedestrians over 300 m x 300 m (time per subject against
+  the 5,000 frame's, target <= 2x, and peak RSS of a fresh process, target <= 1 GB);
 - each own model's 158-subject frame time against `ngsim-paper`'s (target <= 1.3x), frames from
   `pishgu_edge.timing.synthetic_frames`.
 """
@@ -15,6 +18,7 @@ import functools
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +35,34 @@ def walkers(rng: np.random.Generator, n: int, side: float, t_in: int, fps: float
             + rng.normal(0, 0.02, (n, t_in, 2))).astype(np.float32)
 
 
+def crowd(case: str, spec) -> np.ndarray:
+    """A worst-case frame: "colocated" (40,000 subjects at one spot) or n walkers over 300 m x 300 m."""
+    if case == "colocated":
+        return np.zeros((40000, spec.t_in, 2), np.float32)
+    return walkers(np.random.default_rng(0), int(case), 300.0, spec.t_in, spec.fps)
+
+
+def _child(model: str, case: str):
+    """(peak RSS MB after loading, after predicting, seconds of the one predict) in a fresh process."""
+    out = subprocess.run([sys.executable, __file__, "--model", model, "--peak-rss-child", case],
+                         capture_output=True, text=True, check=True).stdout.split()
+    return float(out[0]), float(out[1]), float(out[2])
+
+
+def worst_cases(model: str, us_per_subject_5000: float) -> dict:
+    """The worst-case rows, each in a fresh process (its first call: the time includes one-off warm-up)."""
+    rows = {}
+    for case, n, rss_target in (("colocated", 40000, 300.0), ("140000", 140000, 1024.0)):
+        loaded, peak, seconds = _child(model, case)
+        rows[case] = {"subjects": n, "seconds": seconds, "us_per_subject": seconds / n * 1e6,
+                      "peak_rss_mb": peak, "peak_rss_mb_loaded": loaded}
+        label = "40,000 co-located" if case == "colocated" else "140,000 over 300 m x 300 m"
+        extra = ("target < 2 s" if case == "colocated" else
+                 f"{seconds / n * 1e6 / us_per_subject_5000:.2f}x the 5,000 frame per subject, target <= 2")
+        print(f"worst case, {label}: {seconds:.2f} s ({extra}); peak RSS {peak:.0f} MB (target < {rss_target:.0f})")
+    return rows
+
+
 def main(argv=None) -> int:
     from pishgu_edge import Predictor
     from pishgu_edge.domains import model_domain
@@ -42,15 +74,19 @@ def main(argv=None) -> int:
                         "(default: every bundled own model)")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--json")
-    parser.add_argument("--peak-rss-child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--peak-rss-child", nargs="?", const="5000", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--no-worst", action="store_true", help="skip the worst-case rows (40,000 co-located, "
+                        "140,000 over 300 m x 300 m)")
     args = parser.parse_args(argv)
-    if args.peak_rss_child:  # print the peak RSS after loading, then after predicting the 5,000 crowd
+    if args.peak_rss_child:  # print the peak RSS after loading, then after predicting the frame, and its time
         from pishgu_edge.timing import peak_rss_mb
 
         predictor = Predictor(args.model)
         loaded = peak_rss_mb()
-        predictor.predict(walkers(np.random.default_rng(0), 5000, 300.0, predictor.spec.t_in, predictor.spec.fps))
-        print(loaded, peak_rss_mb())
+        frame = crowd(args.peak_rss_child, predictor.spec)
+        start = time.perf_counter()
+        predictor.predict(frame)
+        print(loaded, peak_rss_mb(), time.perf_counter() - start)
         return 0
     out = {}
 
@@ -63,8 +99,9 @@ def main(argv=None) -> int:
     t = interleaved(fns, args.rounds, {158: 20, 5000: 2}, warmup=1)
     per = {n: float(np.median(t[n].wall)) / n * 1e6 for n in frames}
     # Peak memory in a fresh process of its own (this one holds the other frames and models).
-    rss = subprocess.run([sys.executable, __file__, "--model", args.model, "--peak-rss-child"], capture_output=True,
-                         text=True, check=True).stdout.split()
+    rss = _child(args.model, "5000")
+    if not args.no_worst:
+        out["worst"] = worst_cases(args.model, per[5000])
     out["crowd"] = {"model": spec.name, "us_per_subject_158": per[158], "us_per_subject_5000": per[5000],
                     "ratio_5000_to_158": per[5000] / per[158], "peak_rss_mb_before": float(rss[0]),
                     "peak_rss_mb_after_5000": float(rss[1])}
