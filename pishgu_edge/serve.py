@@ -11,7 +11,8 @@ Each replica holds one `Predictor`; concurrent requests (one frame each) are mer
   (the model card). Each ``/predict`` answer carries the size of the batch it ran in, in the header
   ``x-pishgu-batch-size``.
 - A Python handle: ``handle = serve.run(build("eth"))``, then ``handle.predict.remote(frame).result()``
-  returns what ``Predictor.predict(frame)`` returns (an `InputError` is raised the same way);
+  returns what ``Predictor.predict(frame)`` returns, to float32 rounding (the frame runs in a batch,
+  `Predictor.predict_frames`; an `InputError` is raised the same way);
   ``handle.card.remote().result()`` the card as a dict.
 
 `build` makes the application (local runs, tests, the CLI); `app_builder` is the same for
@@ -47,6 +48,9 @@ __all__ = ["PishguDeployment", "build", "app_builder", "BATCH_SIZE_HEADER", "htt
 DEFAULT_MODEL = "eth"
 DEFAULT_MAX_BATCH_SIZE = 32
 DEFAULT_BATCH_WAIT_MS = 5.0
+# Subjects per request: far above a camera's frame, far below what would stall a replica's batch (a batch
+# beyond it in total is run frame by frame, each frame within it).
+MAX_SUBJECTS = 20_000
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
 # One frame's outcome inside a batch: (result, error, batch size); exactly one of result and error is set.
@@ -85,7 +89,7 @@ class PishguDeployment:
     sets the batching (B = 1: batching off) without restarting the replica."""
 
     def __init__(self, model: str = DEFAULT_MODEL, threads: int = 1, max_speed: Optional[float] = None):
-        self.predictor = Predictor(model, threads=threads, max_speed=max_speed)
+        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS)
         self.spec = self.predictor.spec
         self._card = json.loads(json.dumps(dataclasses.asdict(self.spec), default=str))
 
@@ -112,7 +116,8 @@ class PishguDeployment:
         return outcomes
 
     async def predict(self, frame: Any) -> Any:
-        """What ``Predictor.predict(frame)`` returns, computed in a batch with concurrent requests."""
+        """What ``Predictor.predict(frame)`` returns, to float32 rounding: computed in a batch with concurrent
+        requests (`Predictor.predict_frames`)."""
         result, error, _ = await self._predict_batch(frame)
         if error is not None:
             raise error
