@@ -69,7 +69,8 @@ class PishguConfig:
     # Shrinkage towards constant velocity: the learned residual times this (1 = as trained). Chosen after
     # training on held-out data sets (experiments/shrink.py); folded into the last layer, no inference cost.
     residual_scale: float = field(default=1.0, metadata=_help(
-        "scale of the learned residual over constant velocity (needs cv_residual; 1 = as trained)", cli=False))
+        "scale of the learned residual over the kinematic base (needs cv_residual; 1 = as trained; 0 trains a "
+        "model that only weighs its kinematic_choice baselines)"))
     # Speed normalisation: the heading frame divided by each subject's last step length (at least
     # speed_floor units per step), so a fast and a slow walker on the same path look the same.
     speed_floor: float = field(default=0.0, metadata=_help(

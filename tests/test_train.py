@@ -212,8 +212,8 @@ def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     # Every field has a flag, and the canonical command reproduces the same options.
     flags = {a.dest for a in parser._subparsers._group_actions[0].choices["train"]._actions}
     expected = {f.name for f in train.fields(train.TrainOptions)} - {"model"}
-    expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out", "residual_scale"}
-    assert expected | {"shrink"} <= flags  # residual_scale is set at export (--shrink), not trained with
+    expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out"}
+    assert expected | {"shrink"} <= flags
     again = parser.parse_args(shlex.split(command)[3:])
     assert train.options_from_args(again) == replace(o, threads=1)
 
