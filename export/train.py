@@ -33,10 +33,11 @@ import torch
 import torch.nn.functional as F
 
 from pishgu_edge.card import ModelSpec
-from pishgu_edge.datasets import Windows, concat_windows, sgan_windows, us101_windows, vehicle_windows
+from pishgu_edge.datasets import sgan_windows, us101_windows, vehicle_windows
 from pishgu_edge.domains import ETH_UCY_SPLITS, EXTRA_PEDESTRIAN_SETS, EXTRA_VEHICLE_SETS, Domain, get_domain
 from pishgu_edge.evaluate import cv_predict_fn, evaluate, score
 from pishgu_edge.predictor import Predictor
+from pishgu_edge.windows import Windows, concat_windows
 
 from .data import Augment, SceneBatcher
 from .model import Pishgu, PishguConfig, count_parameters

@@ -15,3 +15,12 @@ class ModelError(PishguError):
 
 class DataError(PishguError):
     """A data file (Social-GAN text, MOT tracker output, US-101 CSV) that cannot be read."""
+
+
+def show(obj: object, limit: int = 60) -> str:
+    """repr() for error messages: never raises, never floods."""
+    try:
+        text = repr(obj)
+    except Exception:  # a hostile __repr__ must not hide the real error
+        text = "<%s object>" % type(obj).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -10,10 +10,10 @@ from typing import Any, Callable, Dict, Optional, Sequence, Union
 
 import numpy as np
 
-from .datasets import Windows
 from .domains import Domain, get_domain
 from .errors import InputError, ModelError
 from .metrics import ade, constant_velocity, fde, rmse_at
+from .windows import Windows
 
 __all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn"]
 

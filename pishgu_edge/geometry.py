@@ -17,8 +17,8 @@ from typing import Any, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .datasets import read_text_lines
 from .errors import DataError, InputError
+from .readers import read_text_lines
 
 __all__ = ["Homography"]
 

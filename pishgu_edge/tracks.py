@@ -96,7 +96,6 @@ Threads
 """
 from __future__ import annotations
 
-import collections.abc
 import math
 import numbers
 import threading
@@ -104,13 +103,10 @@ from typing import Any, Callable, Dict, Hashable, Iterator, List, Mapping, Optio
 
 import numpy as np
 
-from .errors import InputError, ModelError
+from .checks import COORD_LIMIT, check_ids, check_number, check_xy, detections_to_arrays
+from .errors import InputError, ModelError, show
 
 __all__ = ["TrackStream", "StreamResult", "COORD_LIMIT"]
-
-#: Largest accepted ``|coordinate|``: far beyond any metre or pixel scene, and float32 (what
-#: the model computes in) resolves only 64 units there. Larger values are sensor garbage.
-COORD_LIMIT = 1e9
 
 _SNAP = 1e-4  # grid steps: a detection this close to a grid point counts as on it
 _NO_SAMPLE = -(2 ** 62)  # _last_k of a track without samples (and of a free slot)
@@ -118,15 +114,6 @@ _MAX_STEPS = float(2 ** 50)  # |timestamp - origin| * fps beyond this is refused
 _PADS = ("velocity", "repeat")
 
 PredictFn = Callable[[np.ndarray], Any]
-
-
-def _show(obj: Any, limit: int = 60) -> str:
-    """repr() for messages: never raises, never floods."""
-    try:
-        text = repr(obj)
-    except Exception:  # a hostile __repr__ must not hide the real error
-        text = "<%s object>" % type(obj).__name__
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class StreamResult:
@@ -212,106 +199,6 @@ class StreamResult:
             self.time, len(self.ids), self.times.shape[0], int(self.coasting.sum()), len(self.restarted))
 
 
-def _check_number(value: Any, what: str) -> float:
-    if isinstance(value, np.ndarray) and value.ndim == 0:
-        value = value[()]
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise InputError("%s must be a real number (seconds), got %s of type %s"
-                         % (what, _show(value), type(value).__name__))
-    try:
-        out = float(value)
-    except (OverflowError, ValueError, TypeError):
-        out = math.inf
-    if not math.isfinite(out):
-        raise InputError("%s must be finite, got %r" % (what, out))
-    return out
-
-
-def _check_ids(ids: Any) -> List[Hashable]:
-    if isinstance(ids, np.ndarray):
-        if ids.ndim != 1:
-            raise InputError("ids must be one-dimensional (n,), got an array of shape %s" % (ids.shape,))
-        ids = ids.tolist()  # numpy scalars -> Python ones (np.int64(3) is stored as 3)
-    elif isinstance(ids, (str, bytes, collections.abc.Mapping, set, frozenset)) or not hasattr(ids, "__iter__"):
-        raise InputError("ids must be an ordered sequence of track ids (list, tuple or 1-D array), got %s"
-                         % type(ids).__name__)
-    else:
-        try:
-            ids = list(ids)
-        except TypeError as exc:
-            raise InputError("ids must be an ordered sequence of track ids; could not read them: %s" % exc) from None
-    try:
-        unique = dict.fromkeys(ids)
-    except TypeError:
-        for pos, tid in enumerate(ids):
-            try:
-                hash(tid)
-            except TypeError:
-                raise InputError("track id %s at position %d is unhashable (%s); ids must be hashable "
-                                 "(int, str, tuple, ...)" % (_show(tid), pos, type(tid).__name__)) from None
-        raise
-    if len(unique) != len(ids):
-        first: Dict[Hashable, int] = {}
-        for pos, tid in enumerate(ids):
-            if tid in first:
-                raise InputError("duplicate track id %s in one update (positions %d and %d); each id may "
-                                 "appear at most once per update" % (_show(tid), first[tid], pos))
-            first[tid] = pos
-    for pos, tid in enumerate(ids):
-        if isinstance(tid, float) and tid != tid:
-            raise InputError("track id at position %d is NaN, which never equals itself; use another id" % pos)
-    return ids
-
-
-def _check_xy(xy: Any, ids: Sequence[Hashable]) -> np.ndarray:
-    n = len(ids)
-    try:
-        arr = np.asarray(xy)
-    except Exception as exc:  # ragged lists, hostile __array__ ...
-        raise InputError("positions must be an (n, 2) array of real numbers; could not read them: %s" % exc) from None
-    if arr.dtype.kind not in "iuf":
-        raise InputError("positions must be real numbers (int or float), got dtype %s" % arr.dtype)
-    if n == 0 and arr.size == 0:
-        return np.zeros((0, 2))
-    if arr.shape != (n, 2):
-        raise InputError("positions must have shape (n, 2) = (%d, 2) for %d ids, got %s" % (n, n, arr.shape))
-    arr = arr.astype(np.float64)  # a copy: the caller may reuse its buffer
-    if not np.isfinite(arr).all():
-        row = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
-        raise InputError("position of track %s is not finite: %s; coordinates must be finite numbers"
-                         % (_show(ids[row]), arr[row].tolist()))
-    if n and np.abs(arr).max() > COORD_LIMIT:
-        row = int(np.flatnonzero((np.abs(arr) > COORD_LIMIT).any(axis=1))[0])
-        raise InputError("position of track %s is %s; coordinates must lie within +-%g"
-                         % (_show(ids[row]), arr[row].tolist(), COORD_LIMIT))
-    return arr
-
-
-def _detections_to_arrays(detections: Any) -> Tuple[List[Hashable], Any]:
-    if not isinstance(detections, collections.abc.Mapping):
-        raise InputError("detections must be a mapping {track_id: (x, y)}, got %s; use update_arrays for "
-                         "arrays" % type(detections).__name__)
-    ids = list(detections.keys())
-    values = list(detections.values())
-    if not values:
-        return ids, np.zeros((0, 2))
-    try:
-        arr = np.asarray(values)
-    except Exception:  # ragged or unreadable values: located below
-        arr = None
-    if arr is None or arr.ndim != 2 or arr.shape[1] != 2:
-        for tid, value in zip(ids, values):
-            try:
-                shape = np.shape(value)
-            except Exception:
-                shape = None
-            if shape != (2,):
-                raise InputError("detection of track %s is %s; expected a position (x, y) of two numbers"
-                                 % (_show(tid), _show(value)))
-        raise InputError("detections must map each id to a position (x, y) of two numbers")
-    return ids, arr
-
-
 class TrackStream:
     """Feed detections frame by frame; get one batched prediction per model frame.
 
@@ -349,31 +236,31 @@ class TrackStream:
                              % type(predict_fn).__name__)
         for name, value in (("t_in", t_in), ("t_out", t_out), ("max_tracks", max_tracks)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                raise InputError("%s must be a positive integer, got %s" % (name, _show(value)))
-        fps = _check_number(fps, "fps")
+                raise InputError("%s must be a positive integer, got %s" % (name, show(value)))
+        fps = check_number(fps, "fps")
         if fps <= 0:
             raise InputError("fps must be > 0 (the model's frame rate), got %r" % fps)
-        max_gap = 3.0 / fps if max_gap is None else _check_number(max_gap, "max_gap")
+        max_gap = 3.0 / fps if max_gap is None else check_number(max_gap, "max_gap")
         if max_gap <= 0:
             raise InputError("max_gap must be > 0 seconds, got %r" % max_gap)
-        timeout = max_gap if timeout is None else _check_number(timeout, "timeout")
+        timeout = max_gap if timeout is None else check_number(timeout, "timeout")
         if timeout <= 0:
             raise InputError("timeout must be > 0 seconds, got %r" % timeout)
         if min_history is None:
             min_history = t_in
         if isinstance(min_history, bool) or not isinstance(min_history, numbers.Integral) \
                 or not 1 <= min_history <= t_in:
-            raise InputError("min_history must be an integer in 1..t_in=%d, got %s" % (t_in, _show(min_history)))
+            raise InputError("min_history must be an integer in 1..t_in=%d, got %s" % (t_in, show(min_history)))
         if pad not in _PADS:
-            raise InputError("pad must be one of %s, got %s" % (_PADS, _show(pad)))
+            raise InputError("pad must be one of %s, got %s" % (_PADS, show(pad)))
         if max_speed is not None:
             if isinstance(max_speed, (bool, np.bool_)) or not isinstance(max_speed, numbers.Real) \
                     or not float(max_speed) > 0:
                 raise InputError("max_speed must be a number > 0 (units per second) or None, got %s"
-                                 % _show(max_speed))
+                                 % show(max_speed))
             max_speed = float(max_speed)
         if not isinstance(retime, (bool, np.bool_)):
-            raise InputError("retime must be True or False, got %s" % _show(retime))
+            raise InputError("retime must be True or False, got %s" % show(retime))
         self.max_speed = None if max_speed is None or max_speed == math.inf else max_speed
         self.retime = bool(retime)
         # the gate compares distances per grid step with this
@@ -382,7 +269,7 @@ class TrackStream:
         self.t_in, self.t_out, self.fps = int(t_in), int(t_out), fps
         self.max_gap, self.timeout, self.max_tracks = max_gap, timeout, int(max_tracks)
         self.min_history, self.pad = int(min_history), pad
-        self._origin_option = None if origin is None else _check_number(origin, "origin")
+        self._origin_option = None if origin is None else check_number(origin, "origin")
         self._lock = threading.Lock()
         self._ring = np.arange(self.t_in)
         self._steps = np.arange(1, self.t_out + 1, dtype=np.float64)
@@ -461,18 +348,18 @@ class TrackStream:
         Returns the :class:`StreamResult` at the last grid point <= timestamp.
         Raises InputError (state unchanged) for any malformed input.
         """
-        t = _check_number(timestamp, "timestamp")
-        ids, xy = _detections_to_arrays(detections)
-        ids = _check_ids(ids)
-        xy = _check_xy(xy, ids)
+        t = check_number(timestamp, "timestamp")
+        ids, xy = detections_to_arrays(detections)
+        ids = check_ids(ids)
+        xy = check_xy(xy, ids)
         with self._lock:
             return self._update(t, ids, xy)
 
     def update_arrays(self, timestamp: float, ids: Sequence[Hashable], xy: Any) -> StreamResult:
         """Array form of :meth:`update`: ``ids`` (n,) distinct hashable ids, ``xy`` (n, 2) positions."""
-        t = _check_number(timestamp, "timestamp")
-        ids = _check_ids(ids)
-        xy = _check_xy(xy, ids)
+        t = check_number(timestamp, "timestamp")
+        ids = check_ids(ids)
+        xy = check_xy(xy, ids)
         with self._lock:
             return self._update(t, ids, xy)
 
@@ -683,7 +570,7 @@ class TrackStream:
         if not np.isfinite(positions).all():
             bad = ~np.isfinite(positions).all(axis=(1, 2))
             raise ModelError("predict_fn returned non-finite positions for %d of %d tracks (e.g. %s)"
-                             % (int(bad.sum()), r, _show(self._slot_id[int(ready[np.flatnonzero(bad)[0]])])))
+                             % (int(bad.sum()), r, show(self._slot_id[int(ready[np.flatnonzero(bad)[0]])])))
         if self.retime:
             self._pred_k[ready] = K
             self._pred_serial[ready] = serials
@@ -760,7 +647,7 @@ class TrackStream:
             except TypeError:
                 s = None
             if s is None:
-                raise InputError("no live track with id %s" % _show(track_id))
+                raise InputError("no live track with id %s" % show(track_id))
             h = int(self._hlen[s])
             k = int(self._last_k[s])
             grid = np.arange(k - h + 1, k + 1)

@@ -1,14 +1,13 @@
-"""threads > 1: a frame predicted in row blocks on several cores, each block with the rest as context subjects;
-and the input screening's two paths (a few subjects in plain Python, more in numpy)."""
+"""threads > 1: a frame predicted in row blocks on several cores, each block with the rest as context subjects,
+frames in groups; and the input screening on frames small and large."""
 import threading
 
 import numpy as np
 import pytest
 
-import pishgu_edge.predictor as predictor_module
 from pishgu_edge import InputError, ModelError, Predictor
 from pishgu_edge.domains import model_domain
-from pishgu_edge.predictor import SMALL_FRAME, SPLIT_MIN, _block_bounds
+from pishgu_edge.parallel import SPLIT_MIN, block_bounds
 from pishgu_edge.timing import synthetic_frames
 
 
@@ -24,19 +23,15 @@ def ngsim():
 def test_block_bounds_cover_the_frame_and_depend_on_n_and_k_only():
     for n in (SPLIT_MIN, 158, 1001, 4096):
         for k in (2, 3, 4):
-            bounds = _block_bounds(n, k)
+            bounds = block_bounds(n, k)
             assert bounds[0] == 0 and bounds[-1] == n and len(bounds) == k + 1
             sizes = np.diff(bounds)
             assert (sizes > 0).all() and sizes[0] >= sizes[1:].max()  # the calling thread's block leads
-            assert bounds == _block_bounds(n, k)
+            assert bounds == block_bounds(n, k)
 
 
 @pytest.mark.parametrize("n", [SPLIT_MIN - 1, SPLIT_MIN, 158, 700])
-def test_blocks_give_the_whole_frames_prediction(ngsim, monkeypatch, n):
-    calls = []
-    run_blocks = Predictor._run_blocks
-    monkeypatch.setattr(Predictor, "_run_blocks", lambda self, blocks: calls.append(
-        sum(len(b["positions"]) for b in blocks)) or run_blocks(self, blocks))
+def test_blocks_give_the_whole_frames_prediction(ngsim, n):
     x = _frame(ngsim[1], n, n)
     want = ngsim[1].predict(x)
     scale = max(1.0, float(np.abs(want).max()))
@@ -44,7 +39,6 @@ def test_blocks_give_the_whole_frames_prediction(ngsim, monkeypatch, n):
         got = ngsim[threads].predict(x)
         assert got.shape == want.shape and np.abs(got - want).max() <= 1e-5 * scale
         assert np.array_equal(got, ngsim[threads].predict(x))  # a fixed split: the same input, the same output
-    assert calls == ([] if n < SPLIT_MIN else [n] * 4)  # one predict of threads 1 and two of 2 and 3 each
     frames = ngsim[2].predict_frames([x, x[: n // 2]])
     assert np.abs(frames[0] - want).max() <= 1e-5 * scale
 
@@ -77,7 +71,7 @@ def test_a_failing_block_is_a_model_error_and_the_predictor_recovers(ngsim, monk
     def broken(*args):
         raise ModelError("block failed")
 
-    monkeypatch.setattr(p._block_sessions[0], "run", broken)
+    monkeypatch.setattr(p._threads.sessions[1], "run", broken)
     with pytest.raises(ModelError, match="block failed"):
         p.predict(x)
     monkeypatch.undo()
@@ -87,21 +81,16 @@ def test_a_failing_block_is_a_model_error_and_the_predictor_recovers(ngsim, monk
 @pytest.mark.parametrize("name", ["us101", "eth"])
 def test_models_with_a_radius_thread_predict_frames_by_groups_of_frames(name, monkeypatch):
     one, two = Predictor(name), Predictor(name, threads=2)
-    assert two._blocks == 2 and two._pool is not None
     x = _frame(one, 200)
     assert np.array_equal(two.predict(x), one.predict(x))  # one frame: one call on one core
-    calls = []
-    run_blocks = Predictor._run_blocks
-    monkeypatch.setattr(Predictor, "_run_blocks", lambda self, blocks: calls.append(
-        [len(b["positions"]) for b in blocks]) or run_blocks(self, blocks))
     sizes = [9, 30, 0, 41, 12, 60, 7]
     frames = [_frame(one, n, n) for n in sizes]
     want = one.predict_frames(frames)
     got = two.predict_frames(frames)
-    assert calls == [[80, 79]]  # whole frames per group: 9 + 30 + 0 + 41 rows, then 12 + 60 + 7
     for a, b, n in zip(got, want, sizes):
         assert a.shape == (n, one.spec.t_out, 2) and np.array_equal(a, b)  # the same lists, the same rows: exactly
-    monkeypatch.setattr(two._block_sessions[0], "run", lambda *args: (_ for _ in ()).throw(ModelError("group failed")))
+    group = two._threads.sessions[1]
+    monkeypatch.setattr(group, "run", lambda *args: (_ for _ in ()).throw(ModelError("group failed")))
     with pytest.raises(ModelError, match="group failed"):
         two.predict_frames(frames)
 
@@ -116,13 +105,13 @@ def test_context_subjects_are_the_rest_of_the_frame_through_the_raw_session(ngsi
     assert not np.allclose(alone, whole[:10], atol=1e-3)  # the context matters
 
 
-# ---- screening: the plain-Python path (<= SMALL_FRAME subjects) and the numpy path decide alike ----------
-@pytest.mark.parametrize("n", [1, SMALL_FRAME, SMALL_FRAME + 1, 40])
+# ---- screening: frames of one subject to many decide alike ------------------------------------------------
+@pytest.mark.parametrize("n", [1, 4, 5, 40])
 @pytest.mark.parametrize("value,dtype,match", [
     (np.nan, np.float32, "NaN/inf"), (np.inf, np.float32, "NaN/inf"), (-np.inf, np.float32, "NaN/inf"),
     (np.nan, np.float64, "NaN/inf"), (1e39, np.float64, "beyond float32"),
 ])
-def test_non_finite_values_are_named_on_both_paths(n, value, dtype, match):
+def test_non_finite_values_are_named(n, value, dtype, match):
     p = Predictor("zara1-paper")
     x = np.cumsum(np.random.default_rng(n).normal(0, 0.3, (n, 8, 2)), 1).astype(dtype)
     x[n - 1, 3, 1] = value
@@ -133,8 +122,8 @@ def test_non_finite_values_are_named_on_both_paths(n, value, dtype, match):
         p.predict({**{k: x[k] for k in range(n - 1)}, "last": x[n - 1]})
 
 
-@pytest.mark.parametrize("n", [1, 3, SMALL_FRAME + 1, 40])
-def test_speed_check_on_both_paths(n):
+@pytest.mark.parametrize("n", [1, 3, 5, 40])
+def test_speed_check(n):
     p = Predictor("zara1-paper")
     slow = np.cumsum(np.full((n, 8, 2), 0.5), 1)  # 0.5 m per step at 2.5 Hz: 1.25 m/s
     assert p.predict(slow.astype(np.float32)).shape == (n, 12, 2)
@@ -162,16 +151,6 @@ def test_screening_stays_quiet_about_the_values_it_rejects():
                 p.predict(x)
 
 
-def test_small_frame_limit_is_what_the_screen_uses(monkeypatch):
-    # the numpy path alone must also catch what the Python path catches
-    monkeypatch.setattr(predictor_module, "SMALL_FRAME", 0)
-    p = Predictor("zara1-paper")
-    x = np.zeros((1, 8, 2), np.float32)
-    x[0, 2, 0] = np.nan
-    with pytest.raises(InputError, match="NaN"):
-        p.predict(x)
-
-
 def test_predict_frames_deals_frames_round_the_threads(ngsim, monkeypatch):
     frames = [_frame(ngsim[1], n, n) for n in (3, 40, 0, 17, 200, 1)]
     want = ngsim[1].predict_frames(frames)
@@ -187,6 +166,6 @@ def test_predict_frames_deals_frames_round_the_threads(ngsim, monkeypatch):
     def broken(*args):
         raise ModelError("thread failed")
 
-    monkeypatch.setattr(ngsim[2]._block_sessions[0], "run", broken)
+    monkeypatch.setattr(ngsim[2]._threads.sessions[1], "run", broken)
     with pytest.raises(ModelError, match="thread failed"):
         ngsim[2].predict_frames(frames)

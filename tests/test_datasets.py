@@ -10,16 +10,7 @@ from shared_figures import ETH_UCY_TEST
 from pishgu_edge.datasets import (
     US101_TEST,
     US101_VAL,
-    TrackRows,
-    Windows,
-    concat_windows,
-    default_domain,
-    detect_kind,
     load_windows,
-    read_mot,
-    read_sgan,
-    read_us101,
-    read_vehicle_csv,
     sgan_windows,
     us101_split_of,
     us101_windows,
@@ -27,7 +18,10 @@ from pishgu_edge.datasets import (
     windows_from_rows,
 )
 from pishgu_edge.errors import DataError
+from pishgu_edge.formats import default_domain, detect_kind
 from pishgu_edge.metrics import ade, constant_velocity, fde, rmse_at
+from pishgu_edge.readers import TrackRows, read_mot, read_sgan, read_us101, read_vehicle_csv
+from pishgu_edge.windows import Windows, concat_windows
 
 
 def _write(path: Path, text: str) -> Path:
@@ -199,7 +193,7 @@ def test_concat_and_take():
     assert c.scene_source == ("a", "a", "b", "b", "b")
     np.testing.assert_array_equal(c.get_scene(2).obs, b.get_scene(0).obs)
     assert c.get_scene(-1).index == 4
-    assert Windows.concat([a]) is a
+    assert concat_windows([a]) is a
     t = c.take_scenes([4, 0])
     _check_windows(t)
     assert list(t.scene_sizes()) == [2, 3] and t.scene_source == ("b", "a")

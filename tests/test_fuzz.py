@@ -18,22 +18,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from pishgu_edge.checks import COORD_LIMIT
 from pishgu_edge.cli.predict import _time_map, read_tracks
-from pishgu_edge.datasets import (
-    detect_kind,
-    load_windows,
-    read_mot,
-    read_sgan,
-    read_us101,
-    read_vehicle_csv,
-    sgan_windows,
-    us101_windows,
-    vehicle_windows,
-    windows_from_rows,
-)
+from pishgu_edge.datasets import load_windows, sgan_windows, us101_windows, vehicle_windows, windows_from_rows
 from pishgu_edge.errors import InputError, ModelError, PishguError
+from pishgu_edge.formats import detect_kind
 from pishgu_edge.geometry import Homography
-from pishgu_edge.tracks import COORD_LIMIT, StreamResult, TrackStream
+from pishgu_edge.readers import read_mot, read_sgan, read_us101, read_vehicle_csv
+from pishgu_edge.tracks import StreamResult, TrackStream
 
 FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

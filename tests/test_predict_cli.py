@@ -8,7 +8,7 @@ import pytest
 
 from pishgu_edge.cli import main
 from pishgu_edge.cli.predict import auto_frame_step
-from pishgu_edge.datasets import detect_kind
+from pishgu_edge.formats import detect_kind
 from pishgu_edge.predictor import Predictor
 
 

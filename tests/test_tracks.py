@@ -8,8 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from pishgu_edge.checks import COORD_LIMIT
 from pishgu_edge.errors import InputError, ModelError, PishguError
-from pishgu_edge.tracks import COORD_LIMIT, StreamResult, TrackStream
+from pishgu_edge.tracks import StreamResult, TrackStream
 
 T_IN, T_OUT, FPS = 8, 12, 2.5
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -21,10 +21,10 @@ from export.data import Augment, SceneBatcher, full_batch  # noqa: E402
 from export.model import PishguConfig  # noqa: E402
 from export.onnx_export import graph_inputs  # noqa: E402
 from pishgu_edge.card import ModelSpec  # noqa: E402
-from pishgu_edge.datasets import Windows  # noqa: E402
 from pishgu_edge.domains import get_domain  # noqa: E402
 from pishgu_edge.evaluate import score  # noqa: E402
 from pishgu_edge.predictor import Predictor  # noqa: E402
+from pishgu_edge.windows import Windows  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth_ucy"
 DOM = get_domain("zara1")  # 8 -> 12 at 2.5 Hz, metres

@@ -12,10 +12,12 @@ from typing import Any, Dict, List, Union
 import numpy as np
 
 from .. import predictor
-from ..datasets import LABELLED_KINDS, US101_SPLITS, Windows, data_files, default_domain, detect_kind, load_windows
+from ..datasets import US101_SPLITS, load_windows
 from ..domains import DOMAINS, Domain, get_domain, model_domain
 from ..errors import DataError, PishguError
 from ..evaluate import cv_predict_fn, predict_windows, score
+from ..formats import LABELLED_KINDS, data_files, default_domain, detect_kind
+from ..windows import Windows
 from .args import add_max_speed, add_threads
 from .plots import pyplot
 

@@ -61,10 +61,11 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
-from ..datasets import KIND_NAMES, TRACK_KINDS, TrackRows, detect_kind, read_mot, read_sgan
 from ..errors import DataError, InputError, PishguError
+from ..formats import KIND_NAMES, TRACK_KINDS, detect_kind
 from ..geometry import Homography
 from ..predictor import Predictor
+from ..readers import TrackRows, read_mot, read_sgan
 from .args import add_max_speed, add_threads, positive_float, positive_int
 from .plots import pyplot
 

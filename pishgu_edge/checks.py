@@ -1,0 +1,266 @@
+"""The one input contract: shapes, dtypes, finiteness, coordinate limits and the speed screen.
+
+`FrameChecks` guards `Predictor`'s public entries (a frame of windows); the functions below guard
+`TrackStream`'s (timestamps, ids, detections). Each runs once per public call: what passed here is
+not checked again further down.
+"""
+import collections.abc
+import math
+import numbers
+from typing import Any, Dict, Hashable, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .card import ModelSpec
+from .domains import DOMAINS
+from .errors import InputError, ModelError, show
+
+#: Largest accepted ``|coordinate|`` of a detection or a data file: far beyond any metre or pixel scene,
+#: and float32 (what the model computes in) resolves only 64 units there. Larger values are sensor garbage.
+COORD_LIMIT = 1e9
+# Fastest plausible subject speed per (subjects, units), in units per second: a faster median speed
+# across a frame means the caller used the wrong units (centimetres into a metres model, say); the
+# stream restarts a single track whose detections imply more (an id switch, a glitch).
+MAX_SPEED = {("pedestrians", "m"): 15.0, ("vehicles", "m"): 100.0}
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+class FrameChecks:
+    """A model's input contract for frames of windows (n, t_in, 2), with its speed bound ``max_speed``
+    (units per second; None: the bound for the model's kind of subject, ``inf``: off)."""
+
+    def __init__(self, spec: ModelSpec, max_speed: Optional[float] = None) -> None:
+        self.spec = spec
+        domain = DOMAINS.get(spec.domain)
+        kind = domain.subjects if domain is not None else "unknown"
+        self.max_speed = MAX_SPEED.get((kind, spec.units), float("inf")) if max_speed is None else max_speed
+        if not self.max_speed > 0:
+            raise ModelError(f"max_speed must be > 0 ({spec.units}/s), got {max_speed!r}")
+        # The screen compares squared travel over the window with this bound.
+        self.max_travel_sq = (self.max_speed * (spec.t_in - 1) / spec.fps) ** 2
+        # The screen's product: per subject, travel x and y over the window, and their negatives.
+        t_in = spec.t_in
+        travel = np.zeros((2 * t_in, 4))
+        travel[2 * (t_in - 1), 0] = travel[2 * t_in - 1, 1] = 1.0
+        travel[0, 0] = travel[1, 1] = -1.0
+        travel[:, 2:] = -travel[:, :2]
+        self._travel = (travel.astype(np.float32), travel)
+
+    def frame(self, positions: Any, where: str = "") -> Tuple[np.ndarray, Optional[List[Hashable]]]:
+        """Validated, screened (n, t_in, 2) array of one frame, and its track ids (None for an array);
+        `where` prefixes every message (which frame of several)."""
+        if type(positions) is not np.ndarray and isinstance(positions, Mapping):
+            ids: Optional[List[Hashable]] = list(positions)
+            # labels formatted only for an error message (a key's __repr__ may fail, and costs time)
+            arrays = [self.array(positions[i], _Label(i, where), single=True) for i in ids]
+            frame = np.concatenate(arrays) if arrays else np.zeros((0, self.spec.t_in, 2), np.float32)
+        else:
+            ids, frame = None, self.array(positions, f"{where}positions")
+        try:
+            self.screen(frame, ids, f"{where}positions")
+        except InputError as e:
+            if not where or str(e).startswith(where):
+                raise
+            raise InputError(f"{where}{e}") from None
+        return frame, ids
+
+    def array(self, positions: Any, what: Any = "positions", single: bool = False) -> np.ndarray:
+        """Shape- and dtype-checked (n, t_in, 2) array of `positions` ((t_in, 2) when `single`): float64 if
+        given so, else float32. A C-contiguous array of that dtype is used as is (never written to), anything
+        else is converted; `screen` checks the values."""
+        t_in = self.spec.t_in
+        if type(positions) is np.ndarray:  # the usual case: no conversion, no try
+            array = positions
+        else:
+            expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
+            try:
+                array = np.asarray(positions)
+            except Exception as e:  # ragged nested lists and the like
+                raise InputError(f"{what} cannot be read as an array ({e}); expected {expected} numbers") from None
+        if array.dtype.kind not in "iuf":
+            raise InputError(f"{what} has dtype {array.dtype}; expected real numbers (float32 ideally)")
+        if single:
+            array = array[None]
+        if array.ndim != 3 or array.shape[1:] != (t_in, 2):
+            expected = f"({t_in}, 2)" if single else f"(n, {t_in}, 2)"
+            raise InputError(f"{what} has shape {array.shape[1:] if single else array.shape}; expected {expected}: "
+                             f"the last {t_in} positions at {self.spec.fps:g} Hz, oldest first")
+        # float64 stays float64 (a large origin keeps its precision until the feed subtracts it); the rest is float32.
+        dtype = np.float64 if array.dtype == np.float64 else np.float32
+        if array.dtype == dtype and array.flags.c_contiguous:
+            return array
+        with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf, caught by screen
+            return np.ascontiguousarray(array, dtype=dtype)
+
+    def screen(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None, what: str = "positions") -> None:
+        """InputError for NaN/inf (or values beyond float32) and for an implausible median speed.
+
+        Two reductions and one small product: the largest magnitude in the frame (NaN propagates through
+        it, so it is also the finiteness test), then per subject the travel over the window (x, y and their
+        negatives, so that one maximum bounds the fastest subject). Only a frame failing either test takes
+        the exact checks (`_finite`, `speed`).
+        """
+        n = frame.shape[0]
+        if not n:
+            return
+        flat = frame.reshape(n, -1)
+        largest = float(np.maximum.reduce(np.abs(flat), axis=None))
+        if not largest <= FLOAT32_MAX:  # NaN, inf, or beyond float32
+            self._finite(frame, ids, what)
+        if largest > 1e18 or 2.0 * float(np.maximum.reduce(flat @ self._travel[frame.dtype.itemsize == 8],
+                                                           axis=None)) ** 2 > self.max_travel_sq:
+            self.speed(frame, ids)
+
+    def _finite(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]], what: str) -> None:
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite = np.isfinite(frame.astype(np.float32, copy=False)).all(axis=(1, 2))
+        if finite.all():
+            return
+        bad = np.flatnonzero(~finite)
+        more = "..." if len(bad) > 10 else ""
+        if ids is not None:
+            names = ", ".join(f"{what}[{show(ids[i])}]" for i in bad[:10])
+            raise InputError(f"{names}{more} {'holds' if len(bad) == 1 else 'hold'} NaN/inf (or values beyond float32)")
+        raise InputError(f"{what} holds NaN/inf (or values beyond float32) for subject(s) at index "
+                         f"{bad[:10].tolist()}{more}")
+
+    def speed(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None) -> None:
+        """InputError when the frame's median speed (a true median: the mean of the middle two for even n)
+        exceeds max_speed, naming the subjects (by ``ids``, else by index) that move implausibly fast."""
+        n = frame.shape[0]
+        if not n or self.max_travel_sq == np.inf:
+            return
+        with np.errstate(over="ignore"):  # absurd magnitudes give inf travel, which fails the test below
+            travel = frame[:, -1] - frame[:, 0]
+            travel_sq = travel[:, 0] * travel[:, 0] + travel[:, 1] * travel[:, 1]
+        if float(travel_sq.max()) <= self.max_travel_sq:  # nobody too fast (the usual case): no median needed
+            return
+        spec = self.spec
+        speed = np.sqrt(travel_sq.astype(np.float64)) * spec.fps / (spec.t_in - 1)
+        median = float(np.median(speed))
+        if median > self.max_speed:
+            fast = np.flatnonzero(travel_sq > self.max_travel_sq)
+            names = ", ".join(f"{show(ids[i]) if ids is not None else i} ({speed[i]:.3g})" for i in fast[:10])
+            raise InputError(f"median speed {median:.3g} {spec.units}/s exceeds {self.max_speed:g}: model "
+                             f"{spec.name!r} expects {spec.units} at {spec.fps:g} Hz (wrong units or "
+                             f"frame rate?); {len(fast)} of {n} subjects move implausibly fast, "
+                             f"{'' if ids is not None else 'at index '}{names}{', ...' if len(fast) > 10 else ''}; "
+                             "Predictor(max_speed=float('inf')) or --max-speed inf on the command line skips this "
+                             "check")
+
+
+class _Label:
+    """``positions[<key>]`` for messages, formatted (with a repr that cannot fail) only when shown."""
+
+    __slots__ = ("key", "prefix")
+
+    def __init__(self, key: Hashable, prefix: str = "") -> None:
+        self.key, self.prefix = key, prefix
+
+    def __str__(self) -> str:
+        return f"{self.prefix}positions[{show(self.key)}]"
+
+
+# ---- the stream's entries: timestamps, ids, detections -------------------------------------------------
+def check_number(value: Any, what: str) -> float:
+    """A finite real number (seconds, a rate) as a float; InputError naming `what` otherwise."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise InputError("%s must be a real number (seconds), got %s of type %s"
+                         % (what, show(value), type(value).__name__))
+    try:
+        out = float(value)
+    except (OverflowError, ValueError, TypeError):
+        out = math.inf
+    if not math.isfinite(out):
+        raise InputError("%s must be finite, got %r" % (what, out))
+    return out
+
+
+def check_ids(ids: Any) -> List[Hashable]:
+    """One update's track ids as a list: ordered, hashable, distinct, not NaN."""
+    if isinstance(ids, np.ndarray):
+        if ids.ndim != 1:
+            raise InputError("ids must be one-dimensional (n,), got an array of shape %s" % (ids.shape,))
+        ids = ids.tolist()  # numpy scalars -> Python ones (np.int64(3) is stored as 3)
+    elif isinstance(ids, (str, bytes, collections.abc.Mapping, set, frozenset)) or not hasattr(ids, "__iter__"):
+        raise InputError("ids must be an ordered sequence of track ids (list, tuple or 1-D array), got %s"
+                         % type(ids).__name__)
+    else:
+        try:
+            ids = list(ids)
+        except TypeError as exc:
+            raise InputError("ids must be an ordered sequence of track ids; could not read them: %s" % exc) from None
+    try:
+        unique = dict.fromkeys(ids)
+    except TypeError:
+        for pos, tid in enumerate(ids):
+            try:
+                hash(tid)
+            except TypeError:
+                raise InputError("track id %s at position %d is unhashable (%s); ids must be hashable "
+                                 "(int, str, tuple, ...)" % (show(tid), pos, type(tid).__name__)) from None
+        raise
+    if len(unique) != len(ids):
+        first: Dict[Hashable, int] = {}
+        for pos, tid in enumerate(ids):
+            if tid in first:
+                raise InputError("duplicate track id %s in one update (positions %d and %d); each id may "
+                                 "appear at most once per update" % (show(tid), first[tid], pos))
+            first[tid] = pos
+    for pos, tid in enumerate(ids):
+        if isinstance(tid, float) and tid != tid:
+            raise InputError("track id at position %d is NaN, which never equals itself; use another id" % pos)
+    return ids
+
+
+def check_xy(xy: Any, ids: Sequence[Hashable]) -> np.ndarray:
+    """One update's positions as a float64 (n, 2) copy: finite and within COORD_LIMIT."""
+    n = len(ids)
+    try:
+        arr = np.asarray(xy)
+    except Exception as exc:  # ragged lists, hostile __array__ ...
+        raise InputError("positions must be an (n, 2) array of real numbers; could not read them: %s" % exc) from None
+    if arr.dtype.kind not in "iuf":
+        raise InputError("positions must be real numbers (int or float), got dtype %s" % arr.dtype)
+    if n == 0 and arr.size == 0:
+        return np.zeros((0, 2))
+    if arr.shape != (n, 2):
+        raise InputError("positions must have shape (n, 2) = (%d, 2) for %d ids, got %s" % (n, n, arr.shape))
+    arr = arr.astype(np.float64)  # a copy: the caller may reuse its buffer
+    if not np.isfinite(arr).all():
+        row = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise InputError("position of track %s is not finite: %s; coordinates must be finite numbers"
+                         % (show(ids[row]), arr[row].tolist()))
+    if n and np.abs(arr).max() > COORD_LIMIT:
+        row = int(np.flatnonzero((np.abs(arr) > COORD_LIMIT).any(axis=1))[0])
+        raise InputError("position of track %s is %s; coordinates must lie within +-%g"
+                         % (show(ids[row]), arr[row].tolist(), COORD_LIMIT))
+    return arr
+
+
+def detections_to_arrays(detections: Any) -> Tuple[List[Hashable], Any]:
+    """``{track_id: (x, y)}`` -> (ids, positions array), the positions not yet checked by value."""
+    if not isinstance(detections, collections.abc.Mapping):
+        raise InputError("detections must be a mapping {track_id: (x, y)}, got %s; use update_arrays for "
+                         "arrays" % type(detections).__name__)
+    ids = list(detections.keys())
+    values = list(detections.values())
+    if not values:
+        return ids, np.zeros((0, 2))
+    try:
+        arr = np.asarray(values)
+    except Exception:  # ragged or unreadable values: located below
+        arr = None
+    if arr is None or arr.ndim != 2 or arr.shape[1] != 2:
+        for tid, value in zip(ids, values):
+            try:
+                shape = np.shape(value)
+            except Exception:
+                shape = None
+            if shape != (2,):
+                raise InputError("detection of track %s is %s; expected a position (x, y) of two numbers"
+                                 % (show(tid), show(value)))
+        raise InputError("detections must map each id to a position (x, y) of two numbers")
+    return ids, arr
