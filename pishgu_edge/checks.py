@@ -38,13 +38,6 @@ class FrameChecks:
             raise ModelError(f"max_speed must be > 0 ({spec.units}/s), got {max_speed!r}")
         # The screen compares squared travel over the window with this bound.
         self.max_travel_sq = (self.max_speed * (spec.t_in - 1) / spec.fps) ** 2
-        # The screen's product: per subject, travel x and y over the window, and their negatives.
-        t_in = spec.t_in
-        travel = np.zeros((2 * t_in, 4))
-        travel[2 * (t_in - 1), 0] = travel[2 * t_in - 1, 1] = 1.0
-        travel[0, 0] = travel[1, 1] = -1.0
-        travel[:, 2:] = -travel[:, :2]
-        self._travel = (travel.astype(np.float32), travel)
 
     def frame(self, positions: Any, where: str = "") -> Tuple[np.ndarray, Optional[List[Hashable]]]:
         """Validated, screened (n, t_in, 2) array of one frame, and its track ids (None for an array);
@@ -55,9 +48,9 @@ class FrameChecks:
             arrays = [self.array(positions[i], _Label(i, where), single=True) for i in ids]
             frame = np.concatenate(arrays) if arrays else np.zeros((0, self.spec.t_in, 2), np.float32)
         else:
-            ids, frame = None, self.array(positions, f"{where}positions")
+            ids, frame = None, self.array(positions, f"{where}positions" if where else "positions")
         try:
-            self.screen(frame, ids, f"{where}positions")
+            self.screen(frame, ids, f"{where}positions" if where else "positions")
         except InputError as e:
             if not where or str(e).startswith(where):
                 raise
@@ -95,20 +88,21 @@ class FrameChecks:
     def screen(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None, what: str = "positions") -> None:
         """InputError for NaN/inf (or values beyond float32) and for an implausible median speed.
 
-        Two reductions and one small product: the largest magnitude in the frame (NaN propagates through
-        it, so it is also the finiteness test), then per subject the travel over the window (x, y and their
-        negatives, so that one maximum bounds the fastest subject). Only a frame failing either test takes
-        the exact checks (`_finite`, `speed`).
+        Elementwise numpy only (a BLAS product here wakes BLAS threads that then compete with onnxruntime's
+        run: +8% at one subject): the largest magnitude in the frame (NaN propagates through it, so it is also
+        the finiteness test), then the largest x or y travel over the window, which bounds the fastest subject.
+        Only a frame failing either test takes the exact checks (`_finite`, `speed`).
         """
-        n = frame.shape[0]
-        if not n:
+        if not frame.shape[0]:
             return
-        flat = frame.reshape(n, -1)
-        largest = float(np.maximum.reduce(np.abs(flat), axis=None))
+        largest = float(np.maximum.reduce(np.abs(frame), axis=None))
         if not largest <= FLOAT32_MAX:  # NaN, inf, or beyond float32
             self._finite(frame, ids, what)
-        if largest > 1e18 or 2.0 * float(np.maximum.reduce(flat @ self._travel[frame.dtype.itemsize == 8],
-                                                           axis=None)) ** 2 > self.max_travel_sq:
+        if largest > 1e18:  # the travel could overflow: the exact check, which stays quiet about it
+            self.speed(frame, ids)
+            return
+        travel = float(np.maximum.reduce(np.abs(frame[:, -1] - frame[:, 0]), axis=None))
+        if 2.0 * travel * travel > self.max_travel_sq:
             self.speed(frame, ids)
 
     def _finite(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]], what: str) -> None:

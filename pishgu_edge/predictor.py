@@ -243,7 +243,9 @@ class Predictor:
         if spec.neighbour_radius > 0:
             origin = positions[:, -1:]  # (n, 1, 2)
         elif spec.translation_invariant:
-            origin = positions[:, -1].mean(0, dtype=np.float64).astype(positions.dtype)
+            # the mean's own sum and division, without np.mean's Python-level wrapper (a few us a call)
+            last_sum = np.add.reduce(positions[:, -1], axis=0, dtype=np.float64)
+            origin = (last_sum / len(positions)).astype(positions.dtype)
         feed = {INPUT_NAME: (positions if origin is None else positions - origin).astype(np.float32, copy=False)}
         if self._takes_context:
             feed[CONTEXT_NAME] = self._no_context
@@ -265,7 +267,7 @@ class Predictor:
         future = self._threads.run(feed, frame_index) if session is None and self._threads is not None else None
         if future is None:
             future = (session or self._session).run([OUTPUT_NAME], feed)[0]
-        if not np.isfinite(future).all():
+        if not np.logical_and.reduce(np.isfinite(future), axis=None):  # (not .all(): its Python wrapper costs)
             raise ModelError(f"model file {str(self.path)!r} returned non-finite output for this frame; are the "
                              f"positions in the model's units ({self.spec.units}) and of a sane magnitude?")
         if positions.dtype != future.dtype:
