@@ -12,8 +12,8 @@ from pishgu_edge.errors import DataError
 from pishgu_edge.formats import KIND_NAMES, LABELLED_KINDS, TRACK_KINDS, detect_kind
 
 PACKAGE = Path(__file__).resolve().parents[1] / "pishgu_edge"
-CORE = ("errors", "domains", "card", "registry", "checks", "predictor", "parallel", "tracks", "metrics", "windows", "readers",
-        "formats", "datasets", "evaluate", "timing")
+CORE = ("errors", "domains", "card", "registry", "checks", "predictor", "parallel", "tracks", "replay", "metrics",
+        "windows", "readers", "formats", "datasets", "evaluate", "timing")
 NUMPY_ONLY = [m for m in CORE if m != "predictor"]
 
 

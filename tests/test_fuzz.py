@@ -19,12 +19,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pishgu_edge.checks import COORD_LIMIT
-from pishgu_edge.cli.predict import _time_map, read_tracks
 from pishgu_edge.datasets import load_windows, sgan_windows, us101_windows, vehicle_windows, windows_from_rows
 from pishgu_edge.errors import InputError, ModelError, PishguError
 from pishgu_edge.formats import detect_kind
 from pishgu_edge.geometry import Homography
 from pishgu_edge.readers import read_mot, read_sgan, read_us101, read_vehicle_csv
+from pishgu_edge.replay import read_tracks, time_map
 from pishgu_edge.tracks import StreamResult, TrackStream
 
 FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -151,8 +151,8 @@ def _pipeline(accepted):
     if "read_tracks" in accepted:
         rows, fmt = accepted["read_tracks"]
         try:
-            _time_map(fmt, rows, None, None)
-            _time_map(fmt, rows, None, "auto")
+            time_map(fmt, rows, None, None)
+            time_map(fmt, rows, None, "auto")
         except PishguError:
             pass
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from pishgu_edge.cli import main
-from pishgu_edge.cli.predict import auto_frame_step
 from pishgu_edge.formats import detect_kind
 from pishgu_edge.predictor import Predictor
+from pishgu_edge.replay import auto_frame_step
 
 
 @pytest.fixture(scope="module")
