@@ -9,7 +9,7 @@ deployment runs batched (``--max-batch-size``, ``--batch-wait-ms``) and with bat
 (max_batch_size 1), the same deployment otherwise; ``--cameras`` threads each send ETH-sized frames
 (``--subjects`` pedestrians, `pishgu_edge.timing.synthetic_frames`) back to back for ``--seconds``
 (closed loop, one frame per request, every request with a timeout): over HTTP
-(`pishgu_edge.serve.http_load`, ``POST /predict``) and/or through a Python handle
+(`load_generator.http_load`, ``POST /predict``) and/or through a Python handle
 (``handle.predict.remote(frame)``). Reported: frames per second answered, p50/p99 latency, the
 mean batch size and the batched / batching-off throughput ratio. Localhost only; stops by itself.
 """
@@ -68,11 +68,12 @@ def handle_load(handle, frames, cameras: int, seconds: float, timeout: float = 1
 def measure(model="eth", cameras=32, subjects=8, seconds=5.0, replicas=(1,), max_batch_size=32, batch_wait_ms=5.0,
             via=("http",), num_cpus=2, seed=0) -> dict:
     import ray
+    from load_generator import http_load
     from ray import serve
 
     from pishgu_edge.domains import get_domain
     from pishgu_edge.registry import resolve
-    from pishgu_edge.serve import build, http_load
+    from pishgu_edge.serve import build
     from pishgu_edge.timing import cpu_model, synthetic_frames
 
     resolve(model)

@@ -175,8 +175,8 @@ class Predictor:
         """Many independent frames at once: one result per frame, each what `predict(frame)` returns.
 
         Each frame is checked as `predict` checks it (an error names the frame). ``errors="return"``: a frame
-        that fails gets its PishguError in its place, the others are still predicted together. Models with
-        bounded neighbourhoods run all frames in one onnxruntime call (the neighbour lists never cross frames).
+        that fails gets in its place the PishguError `predict(frame)` raises, the others are still predicted
+        together. Models with bounded neighbourhoods run all frames in one onnxruntime call.
         """
         if isinstance(frames, (np.ndarray, Mapping)):
             raise InputError("predict_frames takes a sequence of frames (arrays or {track_id: track} mappings); "
@@ -187,7 +187,7 @@ class Predictor:
         checked = []  # (place in out, frame, ids)
         for k, frame in enumerate(frames):
             try:
-                checked.append((k, *self._checks.frame(frame, f"frame {k}: ")))
+                checked.append((k, *self._checks.frame(frame, f"frame {k}: " if errors == "raise" else "")))
                 out.append(None)
             except PishguError as e:
                 if errors == "raise":

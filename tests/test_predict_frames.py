@@ -92,3 +92,19 @@ def test_a_bad_frame_is_named():
         predictor.predict_frames(good)
     with pytest.raises(InputError, match="sequence of frames"):
         predictor.predict_frames({"a": good[0]})
+
+
+@pytest.mark.parametrize("model", ["eth", "zara1-paper"])
+def test_errors_return_puts_each_bad_frames_error_in_its_place(model):
+    predictor = Predictor(model)
+    good = mixed_frames(predictor)[:3]
+    frames = [good[0], np.zeros((3, 5, 2)), good[1], good[2] * 1000.0, good[2]]
+    got = predictor.predict_frames(frames, errors="return")
+    for k in (0, 2, 4):
+        assert_same(got[k], predictor.predict(frames[k]))
+    for k in (1, 3):
+        with pytest.raises(InputError) as alone:
+            predictor.predict(frames[k])
+        assert isinstance(got[k], InputError) and str(got[k]) == str(alone.value)
+    with pytest.raises(InputError, match="errors must be"):
+        predictor.predict_frames(frames, errors="ignore")

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the load generator
+
 from pishgu_edge import InputError, Predictor, get_domain
 from pishgu_edge.timing import synthetic_frames
 
@@ -124,8 +126,11 @@ def test_batch_handler_fails_only_the_bad_frames(predictor, frames):
     for k in (0, 2, 4):
         assert outcomes[k][1] is None
         assert_same(outcomes[k][0], predictor.predict(batch[k]))
-    assert "shape (3, 5, 2)" in str(outcomes[1][1]) and "median speed" in str(outcomes[3][1])
     assert isinstance(outcomes[1][1], InputError) and outcomes[1][0] is None
+    for k in (1, 3):  # each bad frame's error is the one predict(frame) raises
+        with pytest.raises(InputError) as alone:
+            predictor.predict(batch[k])
+        assert str(outcomes[k][1]) == str(alone.value)
 
 
 def test_app_builder_checks_its_arguments():
@@ -362,7 +367,7 @@ def check_answers(result, predictor, frames):
 
 def test_load_batched_and_unbatched(cluster, predictor, frames):
     """32 cameras of 8 pedestrians for 4 s each: 1 replica, 2 replicas, 1 replica without batching."""
-    from pishgu_edge.serve import http_load
+    from load_generator import http_load
 
     url = f"http://127.0.0.1:{cluster}/predict"
     summaries = {}
@@ -407,8 +412,7 @@ def test_a_replica_killed_under_load_is_replaced(cluster, predictor, frames):
     """Kill one of 2 replicas 2 s into 14 s of load: failures are bounded and clear, nothing hangs,
     Serve starts a replacement, requests sent after it is up succeed, every answer is right."""
     import ray
-
-    from pishgu_edge.serve import http_load
+    from load_generator import http_load
 
     deploy(replicas=2, max_batch_size=32, batch_wait_ms=5.0)
     before = replica_actors()
