@@ -155,7 +155,48 @@ class _Label:
         return f"{self.prefix}positions[{show(self.key)}]"
 
 
-# ---- the stream's entries: timestamps, ids, detections -------------------------------------------------
+# ---- the stream's entries: its options, timestamps, ids, detections ----------------------------------
+PADS = ("velocity", "repeat")
+
+
+def check_stream_options(predict_fn: Any, t_in: Any, t_out: Any, fps: Any, max_gap: Any, timeout: Any,
+                         min_history: Any, pad: Any, max_tracks: Any, max_speed: Any,
+                         retime: Any) -> Tuple[float, float, float, int, Optional[float]]:
+    """`TrackStream`'s options checked; (fps, max_gap, timeout, min_history, max_speed) with their defaults
+    filled in (max_gap 3 / fps, timeout max_gap, min_history t_in)."""
+    if not callable(predict_fn):
+        raise InputError("predict_fn must be callable (windows (n, t_in, 2) -> (n, t_out, 2)), got %s"
+                         % type(predict_fn).__name__)
+    for name, value in (("t_in", t_in), ("t_out", t_out), ("max_tracks", max_tracks)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise InputError("%s must be a positive integer, got %s" % (name, show(value)))
+    fps = check_number(fps, "fps")
+    if fps <= 0:
+        raise InputError("fps must be > 0 (the model's frame rate), got %r" % fps)
+    max_gap = 3.0 / fps if max_gap is None else check_number(max_gap, "max_gap")
+    if max_gap <= 0:
+        raise InputError("max_gap must be > 0 seconds, got %r" % max_gap)
+    timeout = max_gap if timeout is None else check_number(timeout, "timeout")
+    if timeout <= 0:
+        raise InputError("timeout must be > 0 seconds, got %r" % timeout)
+    if min_history is None:
+        min_history = t_in
+    if isinstance(min_history, bool) or not isinstance(min_history, numbers.Integral) \
+            or not 1 <= min_history <= t_in:
+        raise InputError("min_history must be an integer in 1..t_in=%d, got %s" % (t_in, show(min_history)))
+    if pad not in PADS:
+        raise InputError("pad must be one of %s, got %s" % (PADS, show(pad)))
+    if max_speed is not None:
+        if isinstance(max_speed, (bool, np.bool_)) or not isinstance(max_speed, numbers.Real) \
+                or not float(max_speed) > 0:
+            raise InputError("max_speed must be a number > 0 (units per second) or None, got %s"
+                             % show(max_speed))
+        max_speed = float(max_speed)
+    if not isinstance(retime, (bool, np.bool_)):
+        raise InputError("retime must be True or False, got %s" % show(retime))
+    return fps, max_gap, timeout, min_history, max_speed
+
+
 def check_number(value: Any, what: str) -> float:
     """A finite real number (seconds, a rate) as a float; InputError naming `what` otherwise."""
     if isinstance(value, np.ndarray) and value.ndim == 0:

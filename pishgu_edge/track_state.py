@@ -1,0 +1,57 @@
+"""A `TrackStream`'s per-track state: one structure of per-slot arrays, a table of its fields."""
+from __future__ import annotations
+
+from typing import Any, Dict, Hashable, List, Sequence, Tuple
+
+import numpy as np
+
+__all__ = ["TrackSlots", "NO_SAMPLE"]
+
+NO_SAMPLE = -(2 ** 62)  # last_k of a track without samples (and of a free slot)
+
+
+class TrackSlots:
+    """A stream's per-track state, one row per slot; a free slot holds each field's fill. Tracks map to slots
+    through ``ids``; slots are handed out low first and grow by doubling, never beyond ``max_tracks``."""
+
+    def __init__(self, t_in: int, t_out: int, retime: bool, max_tracks: int) -> None:
+        # field: (shape of one row, dtype, fill of a free slot)
+        self.fields: Dict[str, Tuple[Tuple[int, ...], Any, Any]] = {
+            "last_u": ((), np.float64, np.inf),  # grid units of the last detection
+            "last_p": ((2,), np.float64, 0.0),  # the last detection
+            "last_k": ((), np.int64, NO_SAMPLE),  # grid index of the newest sample
+            "hlen": ((), np.int64, 0),  # contiguous samples ending at last_k (<= t_in)
+            "jumped": ((), bool, False),  # restarted by the speed gate, no plausible step since
+            "serial": ((), np.int64, -1),  # changes whenever a slot's history restarts
+            "hist": ((t_in, 2), np.float64, 0.0),  # ring: sample k at [k % t_in]
+        }
+        if retime:  # each slot's last prediction: grid index, serial, observed, window end + path
+            self.fields.update({"pred_k": ((), np.int64, NO_SAMPLE), "pred_serial": ((), np.int64, -1),
+                                "pred_obs": ((), np.int64, 0), "pred_path": ((t_out + 1, 2), np.float64, 0.0)})
+        self.max_tracks = max_tracks
+        self.ids: Dict[Hashable, int] = {}  # track id -> slot
+        self.slot_id: List[Any] = []
+        self.free: List[int] = []
+        self.cap = 0
+        for name, (shape, dtype, fill) in self.fields.items():
+            setattr(self, name, np.full((0,) + shape, fill, dtype))
+
+    def grow(self, need: int) -> None:
+        old = self.cap
+        new = min(self.max_tracks, max(16, 2 * old, need))
+        for name, (shape, dtype, fill) in self.fields.items():
+            setattr(self, name, np.concatenate([getattr(self, name), np.full((new - old,) + shape, fill, dtype)]))
+        self.slot_id.extend([None] * (new - old))
+        self.free.extend(range(new - 1, old - 1, -1))  # pop() hands out low slots first
+        self.cap = new
+
+    def evict(self, slots: Sequence[int]) -> None:
+        for s in slots:
+            s = int(s)
+            del self.ids[self.slot_id[s]]
+            self.slot_id[s] = None
+            self.free.append(s)
+        if len(slots):
+            idx = np.asarray(slots, dtype=np.intp)
+            for name, (_, _, fill) in self.fields.items():
+                getattr(self, name)[idx] = fill
