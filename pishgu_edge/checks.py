@@ -13,7 +13,7 @@ import numpy as np
 
 from .card import ModelSpec
 from .domains import DOMAINS
-from .errors import InputError, ModelError, show
+from .errors import InputError, ModelError, PishguError, show
 
 #: Largest accepted ``|coordinate|`` of a detection or a data file: far beyond any metre or pixel scene,
 #: and float32 (what the model computes in) resolves only 64 units there. Larger values are sensor garbage.
@@ -56,6 +56,24 @@ class FrameChecks:
                 raise
             raise InputError(f"{where}{e}") from None
         return frame, ids
+
+    def frames(self, frames: Any, errors: str = "raise") -> List[Any]:
+        """Each of many frames checked as `frame` checks one: (array, ids); with ``errors="return"`` a failing
+        frame's place holds the PishguError `frame` raises for it alone (so without the frame's number)."""
+        if isinstance(frames, (np.ndarray, Mapping)):
+            raise InputError("predict_frames takes a sequence of frames (arrays or {track_id: track} mappings); "
+                             "for one frame use predict")
+        if errors not in ("raise", "return"):
+            raise InputError(f"errors must be 'raise' or 'return', got {errors!r}")
+        if errors == "raise":
+            return [self.frame(frame, f"frame {k}: ") for k, frame in enumerate(frames)]
+        out: List[Any] = []
+        for frame in frames:
+            try:
+                out.append(self.frame(frame))
+            except PishguError as e:
+                out.append(e)
+        return out
 
     def array(self, positions: Any, what: Any = "positions", single: bool = False) -> np.ndarray:
         """Shape- and dtype-checked (n, t_in, 2) array of `positions` ((t_in, 2) when `single`): float64 if

@@ -1,5 +1,5 @@
 """`Predictor`: one onnxruntime session, strict input checks, one `run` per frame for all subjects."""
-from typing import Any, Dict, Hashable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Hashable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import onnxruntime as ort
@@ -7,7 +7,7 @@ import onnxruntime as ort
 from . import registry
 from .card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
 from .checks import FrameChecks
-from .errors import InputError, ModelError, PishguError, show
+from .errors import ModelError, PishguError, show
 from .neighbours import neighbour_lists, neighbour_offsets
 from .parallel import Threads
 from .tracks import TrackStream
@@ -111,15 +111,10 @@ class Predictor:
     ``model``: a bundled model name (``pishgu-edge info`` lists them), a domain name (its default
     model) or a path to an ``.onnx`` file following the contract (input ``positions`` float32
     (n, t_in, 2) absolute, oldest first; output ``future`` float32 (n, t_out, 2) absolute).
-    ``threads``: cores one call may use (`pishgu_edge.parallel`: row blocks of a large frame for the
-    fully connected models, groups of frames in ``predict_frames`` for models with a radius;
-    onnxruntime's intra-op threads for other models). ``max_speed``: reject frames whose median speed
-    exceeds it (units per second; None = the model's domain default, ``float("inf")`` = off); the
-    stream restarts single tracks faster than it. ``providers``: onnxruntime execution providers
-    (default CPU). Every onnxruntime failure, at load or run, is a ModelError naming the file.
-
-    ``predict`` is thread-safe: it keeps no state between calls (onnxruntime sessions may be run
-    from several threads at once).
+    ``threads``: cores one call may use (see `pishgu_edge.parallel`). ``max_speed``: reject frames whose
+    median speed exceeds it (units per second; None = the model's domain default, ``float("inf")`` = off).
+    ``providers``: onnxruntime execution providers (default CPU). Every onnxruntime failure, at load or
+    run, is a ModelError naming the file. ``predict`` is thread-safe: it keeps no state between calls.
     """
 
     def __init__(self, model: Union[str, Any] = "vehicle", threads: int = 1, max_speed: Optional[float] = None,
@@ -178,37 +173,16 @@ class Predictor:
         that fails gets in its place the PishguError `predict(frame)` raises, the others are still predicted
         together. Models with bounded neighbourhoods run all frames in one onnxruntime call.
         """
-        if isinstance(frames, (np.ndarray, Mapping)):
-            raise InputError("predict_frames takes a sequence of frames (arrays or {track_id: track} mappings); "
-                             "for one frame use predict")
-        if errors not in ("raise", "return"):
-            raise InputError(f"errors must be 'raise' or 'return', got {errors!r}")
-        out: List[Any] = []
-        checked = []  # (place in out, frame, ids)
-        for k, frame in enumerate(frames):
-            try:
-                checked.append((k, *self._checks.frame(frame, f"frame {k}: " if errors == "raise" else "")))
-                out.append(None)
-            except PishguError as e:
-                if errors == "raise":
-                    raise
-                out.append(e)
-        if not checked:
-            return out
+        checked = self._checks.frames(frames, errors)
+        good = [c for c in checked if not isinstance(c, PishguError)]
         try:
-            futures = self._infer_all([frame for _, frame, _ in checked])
+            futures = self._infer_all([frame for frame, _ in good]) if good else []
         except ModelError:
             if errors == "raise":
                 raise
-            futures = []  # one frame the model fails on: each alone, so that only that one fails
-            for _, frame, _ in checked:
-                try:
-                    futures.append(self._infer(frame))
-                except ModelError as e:
-                    futures.append(e)
-        for (k, _, ids), future in zip(checked, futures):
-            out[k] = future if isinstance(future, PishguError) else _by_id(future, ids)
-        return out
+            futures = [_or_error(self._infer, frame) for frame, _ in good]  # each alone: only the failing one fails
+        done = iter(futures)
+        return [c if isinstance(c, PishguError) else _by_id(next(done), c[1]) for c in checked]
 
     def stream(self, **options):
         """A streaming front end fed by tracker detections; see `pishgu_edge.tracks.TrackStream`.
@@ -233,12 +207,9 @@ class Predictor:
         return self._feed(self._checks.frame(positions)[0])[0]
 
     def _feed(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None):
-        """The session's inputs for checked positions, and the origin to add back to its output.
-
-        Models with a radius see only relative coordinates: each track is shifted by its own last position.
-        Other translation-invariant models: the whole frame by one origin. The shift happens in the input's own
-        precision (float64 stays float64 until after it), so large coordinates (UTM, say) keep theirs.
-        """
+        """The session's inputs for checked positions, and the origin to add back to its output: each track's own
+        last position (models with a radius), the frame's mean (other translation-invariant models), subtracted in
+        the input's own precision so that large coordinates (UTM, say) keep theirs."""
         spec, origin = self.spec, None
         if spec.neighbour_radius > 0:
             origin = positions[:, -1:]  # (n, 1, 2)
@@ -288,8 +259,18 @@ class Predictor:
         return self._threads.each(lambda array, session: self._infer(array, session=session), arrays)
 
 
-def _by_id(future: np.ndarray, ids: Optional[List[Hashable]]):
-    return future if ids is None else {track_id: future[i] for i, track_id in enumerate(ids)}
+def _by_id(future: Any, ids: Optional[List[Hashable]]):
+    """An array's rows by track id where the frame came by id (an error stays itself)."""
+    if ids is None or isinstance(future, PishguError):
+        return future
+    return {track_id: future[i] for i, track_id in enumerate(ids)}
+
+
+def _or_error(infer: Callable[[np.ndarray], np.ndarray], frame: np.ndarray) -> Any:
+    try:
+        return infer(frame)
+    except ModelError as e:
+        return e
 
 
 def load(model: Union[str, Any] = "vehicle", **kwargs) -> Predictor:
