@@ -2,7 +2,7 @@
 on the bundled ONNX files (onnxruntime, one call per scene).
 
     python benchmarks/accuracy_table.py                   # markdown to stdout
-    python benchmarks/accuracy_table.py --readme README.md  # replace the text between the markers
+    python benchmarks/accuracy_table.py --readme docs/results.md  # replace the text between the markers
     python benchmarks/accuracy_table.py --json results.json # also the numbers as JSON ('-': stdout)
 
 ETH/UCY (leave-one-out test sets, Social-GAN windows, 8 -> 12 steps at 2.5 FPS, metres): per split

@@ -1,7 +1,7 @@
 """Leave-one-data-set-out figures of a recipe, measured through exported ONNX files as `pishgu-edge eval` measures.
 
     python experiments/lodo_eval.py runs --prefix ped-local10speed- --shrink 0.8 \\
-        --json benchmarks/results/lodo_pedestrian.json --readme README.md
+        --json benchmarks/results/lodo_pedestrian.json --readme docs/results.md
 
 For every finished run `runs/<prefix><held-out>_s<seed>/`, rebuilds the graph from `best.pt` with the residual scaled
 by `--shrink`, exports it, and scores the held-out set with `Predictor` + `pishgu_edge.evaluate` (one call per scene),
