@@ -25,15 +25,17 @@ from typing import Any, Callable, Dict, Hashable, List, Mapping, NamedTuple, Opt
 
 import numpy as np
 
+from .datasets import load_windows
 from .domains import Domain
-from .errors import PishguError
+from .errors import DataError, PishguError
 
 try:
     import resource
 except ImportError:  # not on Windows
     resource = None
 
-__all__ = ["frame_sizes", "synthetic_frames", "Timing", "time_calls", "interleaved", "cpu_model", "peak_rss_mb"]
+__all__ = ["frame_sizes", "synthetic_frames", "Timing", "time_calls", "interleaved", "cpu_model", "peak_rss_mb",
+           "data_frames", "percentiles", "time_frames", "frame_summary", "measure_predictor"]
 
 # Typical speed (units per second) and scene size (units) of synthetic subjects.
 _SPEED = {("vehicles", "m"): 15.0, ("pedestrians", "m"): 1.3, ("pedestrians", "px"): 20.0}
@@ -162,3 +164,76 @@ def peak_rss_mb() -> Optional[float]:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)  # bytes on macOS, KiB elsewhere
 
+
+# ---- what pishgu-edge bench measures -----------------------------------------------------------------
+def data_frames(path: str, domain: Domain, limit: int = 100_000) -> List[np.ndarray]:
+    """The scenes of a data file (Social-GAN text or folder, US-101 CSV, vehicle CSV or folder) as frames."""
+    windows = load_windows(path, domain, split="all" if domain.name in ("us101", "ngsim", "vehicle") else "test")
+    frames = [scene.obs for _, scene in zip(range(limit), windows.scenes())]
+    if not frames:
+        raise DataError(f"{path}: no scenes with {domain.t_in} + {domain.t_out} steps to replay")
+    return frames
+
+
+def percentiles(ms: np.ndarray) -> Dict[str, float]:
+    return {"p50": float(np.percentile(ms, 50)), "p90": float(np.percentile(ms, 90)),
+            "p99": float(np.percentile(ms, 99)), "mean": float(ms.mean()), "min": float(ms.min())}
+
+
+def time_frames(fn, frames: Sequence[np.ndarray], max_frames: Optional[int], seconds: Optional[float],
+                warmup: int = 10, progress: bool = False, desc: str = "frames") -> Dict[str, Any]:
+    """Call fn(frame) on `frames` (cycled): `warmup` untimed, then timed until `max_frames` calls or
+    `seconds` (either may be None, not both). Returns the per-call times (ms) and subject counts."""
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm  # optional: a progress bar on long runs
+
+            bar = tqdm(total=max_frames, desc=desc, unit="frame", leave=False, file=sys.stderr)
+        except ImportError:
+            bar = None
+    t = time_calls(fn, frames, max_frames, seconds, warmup, on_call=None if bar is None else bar.update)
+    if bar is not None:
+        bar.close()
+    sizes = [frames[i % len(frames)].shape[0] for i in range(len(t.wall))]
+    return {"ms": t.wall * 1e3, "cpu_ms": t.cpu * 1e3, "subjects": np.asarray(sizes)}
+
+
+def frame_summary(result: Dict[str, Any]) -> Dict[str, Any]:
+    ms, subjects = result["ms"], result["subjects"]
+    total_s = float(ms.sum()) / 1e3
+    return {"frame_ms": percentiles(ms), "per_sample_ms": float(ms.sum() / max(int(subjects.sum()), 1)),
+            "fps": float(len(ms) / total_s) if total_s > 0 else float("inf"), "frames": int(len(ms))}
+
+def measure_predictor(predictor: Any, frames: Sequence[np.ndarray], max_frames: Optional[int],
+                      seconds: Optional[float], warmup: int = 10, progress: bool = False,
+                      per_sample: bool = False) -> Dict[str, Any]:
+    """What ``pishgu-edge bench`` measures of a `Predictor`: one `predict` call per frame (`time_frames`), the
+    raw onnxruntime session on the same frames (its inputs prepared outside the timing), the calling thread's
+    CPU time per frame, and with `per_sample` the paper's protocol (one subject per call)."""
+    batched = time_frames(predictor.predict, frames, max_frames, seconds, warmup, progress, "batched")
+    used = [frames[i % len(frames)] for i in range(min(len(batched["ms"]), len(frames)))]
+    session = predictor.session  # the raw onnxruntime call, for what Predictor's checks cost
+    feed_of = {id(f): predictor.session_inputs(f) for f in used}  # prepared outside the timing
+    raw = time_frames(lambda f: session.run(None, feed_of[id(f)]), used, len(batched["ms"]), seconds, warmup)
+    subjects = batched["subjects"]
+    result = dict(frame_summary(batched), subjects_per_frame=float(subjects.mean()), subjects_min=int(subjects.min()),
+                  subjects_max=int(subjects.max()), session_frame_ms=frame_summary(raw)["frame_ms"],
+                  # CPU time of the calling thread per frame: with one thread, what the frame costs without the
+                  # time other processes held the core (a noisy shared machine inflates wall time, not this).
+                  frame_cpu_ms=percentiles(batched["cpu_ms"]))
+    if per_sample:
+        count = max(3, min(len(batched["ms"]), 200))
+
+        def one_by_one(frame):
+            for i in range(frame.shape[0]):
+                predictor.predict(frame[i: i + 1])
+
+        single = frame_summary(time_frames(one_by_one, used or frames, count, seconds, min(warmup, 3),
+                                           progress, "per-sample"))
+        result["per_sample_protocol"] = {
+            "frame_ms": single["frame_ms"], "per_sample_ms": single["per_sample_ms"], "fps": single["fps"],
+            "frames": single["frames"],
+            "batched_speedup": single["frame_ms"]["mean"] / result["frame_ms"]["mean"],
+        }
+    return result

@@ -25,20 +25,19 @@ import os
 import platform
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict
 
 import numpy as np
 import onnxruntime as ort
 
-from ..datasets import load_windows
 from ..domains import DOMAINS, Domain, model_domain
 from ..errors import DataError, InputError, PishguError
 from ..predictor import Predictor
 from ..registry import default_model
-from ..timing import cpu_model, frame_sizes, peak_rss_mb, synthetic_frames, time_calls
+from ..timing import cpu_model, data_frames, frame_sizes, measure_predictor, peak_rss_mb, synthetic_frames
 from .args import add_threads, positive_float, positive_int
 
-__all__ = ["PAPER_TABLE4", "TABLE4_ROW", "data_frames", "time_frames", "add_cli", "run"]
+__all__ = ["PAPER_TABLE4", "TABLE4_ROW", "add_cli", "run"]
 
 # The paper's Table 4 (Jetson Xavier NX and Nano CPUs, one subject per call): samples per frame,
 # ms per sample and FPS on each board.
@@ -56,52 +55,6 @@ TABLE4_ROW = {"ngsim": "NGSIM", "us101": "NGSIM", "eth": "ETH", "hotel": "ETH", 
               "zara2": "UCY", "virat": "ActEV_VIRAT"}
 
 POOL = 64  # distinct frames generated and cycled through
-
-
-# --------------------------------------------------------------------------------------------
-# Frames
-# --------------------------------------------------------------------------------------------
-def data_frames(path: str, domain: Domain, limit: int = 100_000) -> List[np.ndarray]:
-    """The scenes of a data file (Social-GAN text or folder, US-101 CSV, vehicle CSV or folder) as frames."""
-    windows = load_windows(path, domain, split="all" if domain.name in ("us101", "ngsim", "vehicle") else "test")
-    frames = [scene.obs for _, scene in zip(range(limit), windows.scenes())]
-    if not frames:
-        raise DataError(f"{path}: no scenes with {domain.t_in} + {domain.t_out} steps to replay")
-    return frames
-
-
-# --------------------------------------------------------------------------------------------
-# Timing
-# --------------------------------------------------------------------------------------------
-def _percentiles(ms: np.ndarray) -> Dict[str, float]:
-    return {"p50": float(np.percentile(ms, 50)), "p90": float(np.percentile(ms, 90)),
-            "p99": float(np.percentile(ms, 99)), "mean": float(ms.mean()), "min": float(ms.min())}
-
-
-def time_frames(fn, frames: Sequence[np.ndarray], max_frames: Optional[int], seconds: Optional[float],
-                warmup: int = 10, progress: bool = False, desc: str = "frames") -> Dict[str, Any]:
-    """Call fn(frame) on `frames` (cycled): `warmup` untimed, then timed until `max_frames` calls or
-    `seconds` (either may be None, not both). Returns the per-call times (ms) and subject counts."""
-    bar = None
-    if progress:
-        try:
-            from tqdm import tqdm  # optional: a progress bar on long runs
-
-            bar = tqdm(total=max_frames, desc=desc, unit="frame", leave=False, file=sys.stderr)
-        except ImportError:
-            bar = None
-    t = time_calls(fn, frames, max_frames, seconds, warmup, on_call=None if bar is None else bar.update)
-    if bar is not None:
-        bar.close()
-    sizes = [frames[i % len(frames)].shape[0] for i in range(len(t.wall))]
-    return {"ms": t.wall * 1e3, "cpu_ms": t.cpu * 1e3, "subjects": np.asarray(sizes)}
-
-
-def _summary(result: Dict[str, Any]) -> Dict[str, Any]:
-    ms, subjects = result["ms"], result["subjects"]
-    total_s = float(ms.sum()) / 1e3
-    return {"frame_ms": _percentiles(ms), "per_sample_ms": float(ms.sum() / max(int(subjects.sum()), 1)),
-            "fps": float(len(ms) / total_s) if total_s > 0 else float("inf"), "frames": int(len(ms))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,40 +131,19 @@ def run(args: argparse.Namespace) -> int:
     long_run = (seconds or 0) > 5 or (max_frames or 0) > 20_000
     progress = long_run and not args.no_progress and sys.stderr.isatty()
 
-    batched = time_frames(predictor.predict, frames, max_frames, seconds, args.warmup, progress, "batched")
-    used = [frames[i % len(frames)] for i in range(min(len(batched["ms"]), len(frames)))]
-    session = predictor.session  # the raw onnxruntime call, for what Predictor's checks cost
-    feed_of = {id(f): predictor.session_inputs(f) for f in used}  # prepared outside the timing
-    raw = time_frames(lambda f: session.run(None, feed_of[id(f)]), used, len(batched["ms"]), seconds, args.warmup)
-    result = _summary(batched)
-    subjects = batched["subjects"]
+    timed = measure_predictor(predictor, frames, max_frames, seconds, args.warmup, progress, args.per_sample)
     result = {
         "domain": domain.name, "model": spec.name, "model_path": str(predictor.path),
-        "subjects_per_frame": float(subjects.mean()), "subjects_min": int(subjects.min()),
-        "subjects_max": int(subjects.max()), "frames_source": source,
-        "frames": result["frames"], "threads": args.threads, "provider": predictor.provider,
-        "frame_ms": result["frame_ms"], "per_sample_ms": result["per_sample_ms"], "fps": result["fps"],
-        "session_frame_ms": _summary(raw)["frame_ms"],
-        # CPU time of the calling thread per frame: with one thread, what the frame costs without the
-        # time other processes held the core (a noisy shared machine inflates wall time, not this).
-        "frame_cpu_ms": _percentiles(batched["cpu_ms"]),
+        "subjects_per_frame": timed["subjects_per_frame"], "subjects_min": timed["subjects_min"],
+        "subjects_max": timed["subjects_max"], "frames_source": source,
+        "frames": timed["frames"], "threads": args.threads, "provider": predictor.provider,
+        "frame_ms": timed["frame_ms"], "per_sample_ms": timed["per_sample_ms"], "fps": timed["fps"],
+        "session_frame_ms": timed["session_frame_ms"], "frame_cpu_ms": timed["frame_cpu_ms"],
         "onnxruntime": ort.__version__, "cpu": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "t_in": spec.t_in, "t_out": spec.t_out,
     }
-    if args.per_sample:
-        count = max(3, min(len(batched["ms"]), 200))
-
-        def one_by_one(frame):
-            for i in range(frame.shape[0]):
-                predictor.predict(frame[i: i + 1])
-
-        single = _summary(time_frames(one_by_one, used or frames, count, seconds, min(args.warmup, 3),
-                                      progress, "per-sample"))
-        result["per_sample_protocol"] = {
-            "frame_ms": single["frame_ms"], "per_sample_ms": single["per_sample_ms"], "fps": single["fps"],
-            "frames": single["frames"],
-            "batched_speedup": single["frame_ms"]["mean"] / result["frame_ms"]["mean"],
-        }
+    if "per_sample_protocol" in timed:
+        result["per_sample_protocol"] = timed["per_sample_protocol"]
     row = TABLE4_ROW.get(domain.name)
     if row is not None:
         result["paper_table4"] = dict(PAPER_TABLE4[row], row=row, hardware="Jetson Xavier NX / Nano CPU")
