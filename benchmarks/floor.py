@@ -10,8 +10,8 @@
 - The model's frame time through `Predictor.predict` and through the raw session (`Predictor.session_inputs`
   prepared outside the timing) at 1, 158, 256 and 2048 subjects, with `threads=1` and `threads=2` (row blocks on
   two cores, `Predictor`'s own splitting), and onnxruntime's own intra-op threading (2 threads) for reference.
-- `Predictor`'s overhead over the raw session, and its parts timed alone (input screening, neighbour lists, the
-  output check) at 1 and 158 subjects.
+- `Predictor`'s overhead over the raw session, and its parts timed alone (input screening, screening plus the feed
+  with its neighbour lists, the output check) at 1 and 158 subjects.
 - The project's own models (`--own`) against the model at 158 subjects, through `Predictor`.
 Ratios are medians over interleaved rounds of the per-round ratio. Prints a table, writes JSON with `--json`.
 """
@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from pishgu_edge import Predictor  # noqa: E402
 from pishgu_edge.card import CONTEXT_NAME, OUTPUT_NAME  # noqa: E402
+from pishgu_edge.checks import FrameChecks  # noqa: E402
 from pishgu_edge.domains import model_domain  # noqa: E402
 from pishgu_edge.predictor import session_options  # noqa: E402
 from pishgu_edge.timing import interleaved, synthetic_frames  # noqa: E402
@@ -115,14 +116,14 @@ def _ratio(t: dict, a, b) -> float:
 
 def overhead_parts(p: Predictor, frames: dict, rounds: int) -> dict:
     """`Predictor`'s own work per call, each part timed alone (what `predict` adds to the session's run)."""
+    checks = FrameChecks(p.spec, p.max_speed)  # the predictor's input contract, on its own
     out = {}
     for n in (1, 158):
-        frame, _ = p._prepare(frames[n])
         feed = p.session_inputs(frames[n])
         future = p.session.run([OUTPUT_NAME], feed)[0]
-        fns = {"screen (checks, speed)": functools.partial(p._prepare, frames[n]),
-               "feed (shift, neighbour lists)": functools.partial(p._feed, frame),
-               "output check": functools.partial(lambda y: np.isfinite(y).all(), future)}
+        fns = {"screen (checks, speed)": functools.partial(checks.frame, frames[n]),
+               "screen + feed (shift, neighbour lists)": functools.partial(p.session_inputs, frames[n]),
+               "output check": functools.partial(lambda y: np.logical_and.reduce(np.isfinite(y), axis=None), future)}
         t = interleaved(fns, rounds, 300 if n == 1 else 100, warmup=3)
         out[str(n)] = {k: float(np.median(v.wall)) for k, v in t.items()}
     return out

@@ -3,8 +3,8 @@
 Fully connected models (they take context subjects) predict a large frame in row blocks, each block
 with the rest of the frame as its context, so every GIN sum still sees the whole frame. Models with a
 radius predict many frames in groups of whole frames (a neighbour list never leaves its frame), and a
-single frame on one core (its lists are built first, on one core: blocks measured 0.8x at 158
-subjects). Both give what one session gives, to float32 rounding, and always split a call alike.
+single frame on one core (its lists are built first, on one core, so blocks would not gain). Both give
+what one session gives, to float32 rounding, and always split a call alike. docs/speed.md has the figures.
 """
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Dict, List, Optional, Sequence
@@ -13,10 +13,10 @@ import numpy as np
 
 from .card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OUTPUT_NAME
 
-# Frames of at least this many subjects are split (benchmarks/floor.py: below it one call on one core is as fast).
+# Frames of at least this many subjects are split (below it one call on one core is as fast: benchmarks/floor.py).
 SPLIT_MIN = 128
-# Rows the calling thread's first block leads by: about a pool thread's wake-up latency (best of 0 to 32 measured
-# at 158 subjects, see benchmarks/README.md).
+# Rows the calling thread's first block leads by: about a pool thread's wake-up latency (the best of 0 to 32 on
+# benchmarks/floor.py's frames).
 BLOCK_LEAD = 16
 
 Feed = Dict[str, np.ndarray]
