@@ -1,19 +1,26 @@
 """Many cameras, one model: a Ray Serve deployment of `Predictor` (the optional extra ``serve``).
 
-Each replica holds one `Predictor`; concurrent requests (one frame each) are merged by
-``@serve.batch`` into one `Predictor.predict_frames` call. Two ways in:
+Each replica holds one `Predictor`; concurrent one-frame requests are merged by ``@serve.batch`` into one
+`Predictor.predict_frames` call, run on a worker thread (never on the replica's event loop). Ways in:
 
 - HTTP JSON: ``POST /predict`` with ``{"positions": [[[x, y], ...], ...]}`` (n subjects of t_in
   positions, oldest first) or ``{"tracks": {id: [[x, y], ...], ...}}`` answers
   ``{"model": name, "future": ...}``, the future in the shape of the request (a list of n tracks of
-  t_out positions, or an object by track id). A bad request gets HTTP 400 ``{"error": message}``
-  (the `InputError` message) and the replica goes on serving. ``GET /healthz`` and ``GET /model``
-  (the model card). Each ``/predict`` answer carries the size of the batch it ran in, in the header
-  ``x-pishgu-batch-size``.
+  t_out positions, or an object by track id); ``{"frames": [frame, ...]}`` (each frame a positions list
+  or a tracks object) answers ``{"model": name, "futures": [...]}`` from one `predict_frames` call.
+  ``POST /streams`` takes detections of many cameras and keeps their `TrackStream` state on the server
+  (`pishgu_edge.serve_streams`). ``GET /healthz`` and ``GET /model`` (the model card). Each one-frame
+  ``/predict`` answer carries the size of the batch it ran in, in the header ``x-pishgu-batch-size``.
+- Every answer is JSON, errors included: ``{"error": message}`` with 400 (bad input: the `InputError`
+  message; also duplicate keys, ids that are not valid Unicode, nesting too deep, too many subjects),
+  401 (a bearer token is set and missing), 408 (the body came too slowly), 413 (the body is too big),
+  422 (the model's output failed its checks), 500/503 (a failure of that request alone, e.g. out of
+  memory: 503). Limits: `pishgu_edge.serve_limits`; the security notes are in docs/serving.md.
 - A Python handle: ``handle = serve.run(build("eth"))``, then ``handle.predict.remote(frame).result()``
   returns what ``Predictor.predict(frame)`` returns, to float32 rounding (the frame runs in a batch,
-  `Predictor.predict_frames`; an `InputError` is raised the same way);
-  ``handle.card.remote().result()`` the card as a dict.
+  `Predictor.predict_frames`; an `InputError` is raised the same way); ``handle.predict_many.remote(frames)``
+  what ``Predictor.predict_frames(frames)`` returns; ``handle.streams.remote({camera: (t, detections)})``
+  the per-camera stream answers; ``handle.card.remote().result()`` the card as a dict.
 
 `build` makes the application (local runs, tests, the CLI); `app_builder` is the same for
 ``serve deploy`` / KubeRay configs (``import_path: pishgu_edge.serve:app_builder``, see
@@ -21,24 +28,29 @@ serve_config.yaml). `http_load` is a load generator of simulated cameras for a r
 
 ``import pishgu_edge`` never imports Ray; this module does, and says how to install it.
 """
+import asyncio
 import dataclasses
 import http.client
 import json
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 from urllib.parse import urlsplit
 
 import numpy as np
 
-from .errors import InputError, PishguError
+from . import serve_limits as limits
+from . import serve_streams as streams
+from .errors import PishguError
 from .predictor import Predictor
 from .registry import resolve
 
 try:
     from ray import serve
+    from ray.serve.config import BackpressureConfig
     from starlette.requests import Request
-    from starlette.responses import JSONResponse
+    from starlette.responses import Response
 except ImportError as e:
     raise PishguError(f"pishgu_edge.serve needs Ray Serve ({e}): pip install 'pishgu-edge[serve]' "
                       "(or pip install 'ray[serve]')") from None
@@ -48,33 +60,20 @@ __all__ = ["PishguDeployment", "build", "app_builder", "BATCH_SIZE_HEADER", "htt
 DEFAULT_MODEL = "eth"
 DEFAULT_MAX_BATCH_SIZE = 32
 DEFAULT_BATCH_WAIT_MS = 5.0
-# Subjects per request: far above a camera's frame, far below what would stall a replica's batch (a batch
-# beyond it in total is run frame by frame, each frame within it).
+# Subjects per request: far above a camera's frame, far below what would stall a replica's batch.
 MAX_SUBJECTS = 20_000
+# Requests waiting at each proxy when every replica is busy; beyond them: 503 with Retry-After. Small on
+# purpose: a request that would wait seconds is better told to come back (the p99 stays bounded).
+DEFAULT_MAX_QUEUED = 64
+RETRY_AFTER_S = 1.0
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
 # One frame's outcome inside a batch: (result, error, batch size); exactly one of result and error is set.
-_Outcome = Tuple[Any, Optional[PishguError], int]
+_Outcome = Tuple[Any, Optional[BaseException], int]
 
 
-def _parse_request(body: bytes, t_in: int) -> Any:
-    """The frame of a ``POST /predict`` body: a nested list or a {track_id: track} dict (InputError if neither)."""
-    try:
-        request = json.loads(body)
-    except ValueError as e:
-        raise InputError(f"the request body is not JSON ({e})") from None
-    if not isinstance(request, dict) or len({"positions", "tracks"} & set(request)) != 1:
-        raise InputError('expected a JSON object with one key, "positions": [[[x, y], ...], ...] (subjects of '
-                         f'{t_in} positions, oldest first) or "tracks": {{id: [[x, y], ...]}}')
-    if "tracks" in request:
-        tracks = request["tracks"]
-        if not isinstance(tracks, dict):
-            raise InputError(f'"tracks" must be an object {{id: [[x, y], ...]}}, got {type(tracks).__name__}')
-        return tracks
-    positions = request["positions"]
-    if not isinstance(positions, list):
-        raise InputError(f'"positions" must be a list of subjects, got {type(positions).__name__}')
-    return positions if positions else np.zeros((0, t_in, 2))
+def _as_frame(frame: Any, t_in: int) -> Any:
+    return np.zeros((0, t_in, 2)) if isinstance(frame, list) and not frame else frame
 
 
 def _to_json(result: Any) -> Any:
@@ -83,15 +82,42 @@ def _to_json(result: Any) -> Any:
     return result.tolist()
 
 
+def _answer(payload: Any, status: int = 200, headers: Optional[Mapping[str, str]] = None) -> Response:
+    return Response(limits.to_json_bytes(payload), status_code=status, headers=dict(headers or {}),
+                    media_type="application/json")
+
+
+def _error(error: BaseException) -> Response:
+    headers = getattr(error, "headers", None) or {}
+    status = limits.error_status(error)
+    if status == 503:
+        headers = dict(headers, **{"Retry-After": str(int(RETRY_AFTER_S))})
+    return _answer({"error": limits.error_text(error)}, status, headers)
+
+
 @serve.deployment(name="pishgu")
 class PishguDeployment:
     """One `Predictor` per replica; ``user_config`` ``{"max_batch_size": B, "batch_wait_ms": W}``
     sets the batching (B = 1: batching off) without restarting the replica."""
 
-    def __init__(self, model: str = DEFAULT_MODEL, threads: int = 1, max_speed: Optional[float] = None):
+    def __init__(self, model: str = DEFAULT_MODEL, threads: int = 1, max_speed: Optional[float] = None,
+                 api_token: Optional[str] = None, request_limits: Optional[Mapping[str, Any]] = None,
+                 stream_options: Optional[Mapping[str, Any]] = None):
         self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS)
         self.spec = self.predictor.spec
         self._card = json.loads(json.dumps(dataclasses.asdict(self.spec), default=str))
+        self._token = api_token
+        request_limits = dict(request_limits or {})
+        self._max_body = int(request_limits.get("max_body_bytes", limits.MAX_BODY_BYTES))
+        self._body_timeout = float(request_limits.get("body_timeout_s", limits.BODY_TIMEOUT_S))
+        # one model thread: batches run in arrival order, and the event loop stays free for I/O
+        self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
+        options = dict(stream_options or {})
+        shards = options.pop("shards", streams.DEFAULT_SHARDS)
+        context = serve.get_replica_context()
+        prefix = context.app_name if context is not None else "local"
+        self._streams = streams.ShardRouter(prefix, shards, dict(
+            options, model=model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS))
 
     def reconfigure(self, config: Mapping[str, Any]) -> None:
         size, wait = _batch_options(config.get("max_batch_size", DEFAULT_MAX_BATCH_SIZE),
@@ -99,21 +125,26 @@ class PishguDeployment:
         self._predict_batch.set_max_batch_size(size)
         self._predict_batch.set_batch_wait_timeout_s(wait / 1000.0)
 
-    @serve.batch(max_batch_size=DEFAULT_MAX_BATCH_SIZE, batch_wait_timeout_s=DEFAULT_BATCH_WAIT_MS / 1000.0)
-    async def _predict_batch(self, frames: List[Any]) -> List[_Outcome]:
+    async def _on_model_thread(self, work, *args):
+        return await asyncio.get_running_loop().run_in_executor(self._model_thread, work, *args)
+
+    def _outcomes(self, frames: List[Any]) -> List[_Outcome]:
         n = len(frames)
         try:
             return [(future, None, n) for future in self.predictor.predict_frames(frames)]
-        except PishguError:  # bad input, or a model failing on one frame (non-finite output)
+        except Exception:  # noqa: BLE001 - one frame's failure, whatever its kind, must fail that frame alone
             pass
-        # A bad frame fails predict_frames for all: run them one by one so that only it fails.
         outcomes: List[_Outcome] = []
         for frame in frames:
             try:
                 outcomes.append((self.predictor.predict(frame), None, n))
-            except PishguError as e:
+            except Exception as e:  # noqa: BLE001 - answered to its own request (400/422/500/503)
                 outcomes.append((None, e, n))
         return outcomes
+
+    @serve.batch(max_batch_size=DEFAULT_MAX_BATCH_SIZE, batch_wait_timeout_s=DEFAULT_BATCH_WAIT_MS / 1000.0)
+    async def _predict_batch(self, frames: List[Any]) -> List[_Outcome]:
+        return await self._on_model_thread(self._outcomes, frames)
 
     async def predict(self, frame: Any) -> Any:
         """What ``Predictor.predict(frame)`` returns, to float32 rounding: computed in a batch with concurrent
@@ -123,35 +154,58 @@ class PishguDeployment:
             raise error
         return result
 
+    async def predict_many(self, frames: Sequence[Any]) -> List[Any]:
+        """What ``Predictor.predict_frames(frames)`` returns (one call for all the frames)."""
+        return await self._on_model_thread(self.predictor.predict_frames, list(frames))
+
+    async def streams(self, cameras: Mapping[Any, Tuple[float, Mapping[Any, Any]]]) -> Dict[str, Dict[str, Any]]:
+        """Per camera, the JSON-ready answer of its server-side stream (see `pishgu_edge.serve_streams`)."""
+        document = {"cameras": {str(c): {"time": t, "detections": d} for c, (t, d) in cameras.items()}}
+        return await self._streams.update(streams.parse_cameras(document, MAX_SUBJECTS))
+
+    def stream_stats(self) -> List[Dict[str, Any]]:
+        """Per shard actor: its cameras, live tracks and incarnation."""
+        return self._streams.stats()
+
     def card(self) -> Dict[str, Any]:
         """The model card (`ModelSpec` fields) as a JSON-ready dict."""
         return self._card
 
-    async def __call__(self, request: Request) -> JSONResponse:
+    async def __call__(self, request: Request) -> Response:
         path = request.url.path
         root = request.scope.get("root_path", "")
         if root and root != "/" and path.startswith(root):
             path = path[len(root):]
         path = "/" + path.strip("/")
-        routes = {"/predict": "POST", "/healthz": "GET", "/model": "GET"}
+        routes = {"/predict": "POST", "/streams": "POST", "/healthz": "GET", "/model": "GET"}
         if path not in routes:
-            return JSONResponse({"error": f"no route {path}; try POST /predict, GET /healthz, GET /model"},
-                                status_code=404)
+            return _answer({"error": f"no route {path}; try POST /predict, POST /streams, GET /healthz, "
+                                     "GET /model"}, 404)
         if request.method != routes[path]:
-            return JSONResponse({"error": f"{path} takes {routes[path]}"}, status_code=405)
-        if path == "/healthz":
-            return JSONResponse({"status": "ok", "model": self.spec.name})
-        if path == "/model":
-            return JSONResponse(self._card)
+            return _answer({"error": f"{path} takes {routes[path]}"}, 405)
+        if path == "/healthz":  # open: load balancers probe it without credentials
+            return _answer({"status": "ok", "model": self.spec.name})
         try:
-            frame = _parse_request(await request.body(), self.spec.t_in)
-        except InputError as e:
-            return JSONResponse({"error": str(e)}, status_code=400)
-        result, error, size = await self._predict_batch(frame)
-        if error is not None:  # the caller's input (400), or what the model made of it (422)
-            return JSONResponse({"error": str(error)}, status_code=400 if isinstance(error, InputError) else 422)
-        return JSONResponse({"model": self.spec.name, "future": _to_json(result)},
-                            headers={BATCH_SIZE_HEADER: str(size)})
+            limits.check_token(request.headers, self._token)
+            if path == "/model":
+                return _answer(self._card)
+            document = await limits.parse_body(request, self._max_body, self._body_timeout)
+            if path == "/streams":
+                cameras = streams.parse_cameras(document, MAX_SUBJECTS)
+                return _answer({"model": self.spec.name, "cameras": await self._streams.update(cameras)})
+            frames, many = limits.frames_of(document, self.spec.t_in)
+            limits.check_subjects(frames, MAX_SUBJECTS)
+            frames = [_as_frame(frame, self.spec.t_in) for frame in frames]
+            if many:
+                futures = await self._on_model_thread(self.predictor.predict_frames, frames)
+                return _answer({"model": self.spec.name, "futures": [_to_json(f) for f in futures]})
+            result, error, size = await self._predict_batch(frames[0])
+            if error is not None:
+                return _error(error)
+            return _answer({"model": self.spec.name, "future": _to_json(result)},
+                           headers={BATCH_SIZE_HEADER: str(size)})
+        except Exception as e:  # noqa: BLE001 - every failure of this request is answered as JSON
+            return _error(e)
 
 
 def _batch_options(max_batch_size: Any, batch_wait_ms: Any) -> Tuple[int, float]:
@@ -167,33 +221,58 @@ def _batch_options(max_batch_size: Any, batch_wait_ms: Any) -> Tuple[int, float]
 
 def build(model: str = DEFAULT_MODEL, replicas: int = 1, max_batch_size: int = DEFAULT_MAX_BATCH_SIZE,
           batch_wait_ms: float = DEFAULT_BATCH_WAIT_MS, threads: int = 1, num_cpus: float = 1.0,
-          max_ongoing_requests: Optional[int] = None, max_speed: Optional[float] = None, **options: Any):
+          max_ongoing_requests: Optional[int] = None, max_speed: Optional[float] = None,
+          max_queued_requests: int = DEFAULT_MAX_QUEUED, api_token: Optional[str] = None,
+          max_body_bytes: int = limits.MAX_BODY_BYTES, body_timeout_s: float = limits.BODY_TIMEOUT_S,
+          stream_shards: int = streams.DEFAULT_SHARDS, stream_max_cameras: int = streams.DEFAULT_MAX_CAMERAS,
+          stream_max_tracks: int = streams.DEFAULT_MAX_TRACKS, stream_idle_s: float = streams.DEFAULT_IDLE_S,
+          **options: Any):
     """The Serve application: `replicas` replicas of `model`, each with `threads` onnxruntime threads
     and `num_cpus` Ray CPUs, batching up to `max_batch_size` requests waiting at most `batch_wait_ms`
     (max_batch_size=1: batching off). `max_ongoing_requests` per replica defaults to twice the batch
-    size (at least 16), so that the next batch gathers while one runs. Further keywords are Serve
-    deployment options (``health_check_period_s=1.0``, ``logging_config={...}``, ...)."""
+    size (at least 64: room for a few slow clients besides the batch); beyond them up to
+    `max_queued_requests` wait at each proxy, and further requests get 503 with ``Retry-After``.
+    `api_token` (default: the PISHGU_API_TOKEN environment variable of the process that builds; none: open)
+    makes every route but /healthz require ``Authorization: Bearer <token>``. Bodies over `max_body_bytes`
+    get 413, bodies slower than `body_timeout_s` 408. Camera streams (``/streams``): `stream_shards` shard
+    actors, each holding at most `stream_max_cameras` cameras of at most `stream_max_tracks` live tracks,
+    cameras unseen for `stream_idle_s` seconds evicted. Further keywords are Serve deployment options
+    (``health_check_period_s=1.0``, ``logging_config={...}``, ...)."""
     resolve(model)  # an unknown model fails here, not in replicas that Serve would retry
     size, wait = _batch_options(max_batch_size, batch_wait_ms)
-    for name, value in (("replicas", replicas), ("threads", threads)):
+    for name, value in (("replicas", replicas), ("threads", threads), ("max_body_bytes", max_body_bytes),
+                        ("stream_shards", stream_shards), ("max_queued_requests", max_queued_requests)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise PishguError(f"{name} must be an integer >= 1, got {value!r}")
-    ongoing = max(2 * size, 16) if max_ongoing_requests is None else int(max_ongoing_requests)
+    if not 0 < float(body_timeout_s) <= 600:
+        raise PishguError(f"body_timeout_s must be in (0, 600] seconds, got {body_timeout_s!r}")
+    streams.check_stream_options(stream_max_cameras, stream_max_tracks, stream_idle_s)
+    ongoing = max(2 * size, 64) if max_ongoing_requests is None else int(max_ongoing_requests)
     if ongoing < size:
         raise PishguError(f"max_ongoing_requests ({ongoing}) must be >= max_batch_size ({size})")
     settings = {"num_replicas": replicas, "max_ongoing_requests": ongoing,
+                "max_queued_requests": max_queued_requests,
+                "backpressure_config": BackpressureConfig(status_code=503, retry_after_s=RETRY_AFTER_S),
                 "user_config": {"max_batch_size": size, "batch_wait_ms": wait},
                 "ray_actor_options": {"num_cpus": float(num_cpus)}}
-    return PishguDeployment.options(**dict(settings, **options)).bind(model, threads, max_speed)
+    request_limits = {"max_body_bytes": max_body_bytes, "body_timeout_s": float(body_timeout_s)}
+    stream_options = {"shards": stream_shards, "max_cameras": stream_max_cameras, "max_tracks": stream_max_tracks,
+                      "idle_s": float(stream_idle_s)}
+    return PishguDeployment.options(**dict(settings, **options)).bind(
+        model, threads, max_speed, limits.api_token(api_token), request_limits, stream_options)
 
 
 _BUILD_ARGS = {"model": str, "replicas": int, "max_batch_size": int, "batch_wait_ms": float, "threads": int,
-               "num_cpus": float, "max_ongoing_requests": int, "max_speed": float}
+               "num_cpus": float, "max_ongoing_requests": int, "max_speed": float, "max_queued_requests": int,
+               "max_body_bytes": int, "body_timeout_s": float, "stream_shards": int, "stream_max_cameras": int,
+               "stream_max_tracks": int, "stream_idle_s": float}
 
 
 def app_builder(args: Dict[str, Any]):
     """Application builder for ``serve run`` / ``serve deploy`` configs: `args` are `build`'s keywords
-    (strings are converted), e.g. ``{"model": "eth", "replicas": 4, "max_batch_size": 32}``."""
+    (strings are converted), e.g. ``{"model": "eth", "replicas": 4, "max_batch_size": 32}``. The API token
+    is never an argument here (configs are shown by Ray's dashboard and CLI): set PISHGU_API_TOKEN in the
+    environment of the process that builds (e.g. the config's ``runtime_env.env_vars`` from a secret)."""
     unknown = sorted(set(args) - set(_BUILD_ARGS))
     if unknown:
         raise PishguError(f"unknown argument(s) {unknown}; expected some of {sorted(_BUILD_ARGS)}")

@@ -5,7 +5,6 @@ CLI, a load test (1 and 2 replicas, batching on and off) and a fault test (a rep
 Everything talks to 127.0.0.1 only; every load is bounded in time and requests, every request has a
 timeout. The measured figures are printed (``pytest -s tests/test_serve.py``).
 """
-import asyncio
 import dataclasses
 import http.client
 import importlib.util
@@ -23,7 +22,10 @@ import numpy as np
 import pytest
 
 from pishgu_edge import InputError, Predictor, get_domain
+from pishgu_edge.cli.serve import local_ray_environment
 from pishgu_edge.timing import synthetic_frames
+
+local_ray_environment(os.environ)  # before Ray is imported: token auth on, loopback only
 
 # Ray Serve's own modules warn about their use of pydantic when imported.
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -119,7 +121,7 @@ def test_batch_handler_fails_only_the_bad_frames(predictor, frames):
     replica = cls.__new__(cls)
     replica.predictor, replica.spec = predictor, predictor.spec
     batch = [frames[0], np.zeros((3, 5, 2)), {"a": frames[1][0]}, frames[2] * 1000.0, frames[3]]
-    outcomes = asyncio.run(cls._predict_batch.__wrapped__(replica, batch))
+    outcomes = cls._outcomes(replica, batch)
     assert [o[2] for o in outcomes] == [5] * 5
     for k in (0, 2, 4):
         assert outcomes[k][1] is None
@@ -277,7 +279,7 @@ def test_handle_answers_equal_direct_predictor(service, predictor, frames):
 BAD = [
     (b"{not json", "not JSON"),
     ([1, 2], "one key"),
-    ({"frames": []}, "one key"),
+    ({"frame": []}, "one key"),
     ({"positions": [], "tracks": {}}, "one key"),
     ({"positions": {"a": 1}}, "must be a list"),
     ({"tracks": [[0, 0]]}, "must be an object"),

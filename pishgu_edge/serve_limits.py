@@ -1,0 +1,179 @@
+"""Request limits, strict JSON parsing and error answers of the HTTP service (`pishgu_edge.serve`).
+
+Everything here is plain Python (no Ray): the body is read against a size cap and a deadline, parsed
+by a JSON reader that refuses what the standard one lets through silently (duplicate keys, ids that
+cannot be written back as UTF-8, nesting too deep), and every answer, errors included, is JSON.
+"""
+import asyncio
+import hmac
+import json
+import os
+from typing import Any, AsyncIterator, Dict, List, Mapping, Optional, Tuple
+
+from .errors import InputError, PishguError
+
+#: Largest request body (bytes): a 20,000-subject frame of 8 steps is about 6 MB of JSON.
+MAX_BODY_BYTES = 8 * 2 ** 20
+#: Seconds a client has to send its whole body; a slower one gets 408 and frees its slot.
+BODY_TIMEOUT_S = 5.0
+#: Frames in one ``{"frames": [...]}`` request and cameras in one ``/streams`` request.
+MAX_FRAMES = 1024
+MAX_CAMERAS = 1024
+#: Bodies larger than this are parsed on a worker thread, not on the replica's event loop.
+PARSE_INLINE_BYTES = 64 * 1024
+#: Environment variable that holds the HTTP API's bearer token (optional).
+TOKEN_ENV = "PISHGU_API_TOKEN"
+
+
+class RequestError(InputError):
+    """A request the service refuses, with the HTTP status that says why (400, 401, 408, 413, ...)."""
+
+    def __init__(self, message: str, status: int = 400, headers: Optional[Mapping[str, str]] = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.headers = dict(headers or {})
+
+
+def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
+    """object_pairs_hook: a JSON object whose keys repeat, or cannot be encoded as UTF-8, is refused."""
+    out: Dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise RequestError(f"duplicate key {json.dumps(key)} in a JSON object (each id once)")
+        try:
+            key.encode("utf-8")
+        except UnicodeEncodeError:
+            raise RequestError(f"key {json.dumps(key)} is not valid Unicode (a lone surrogate)") from None
+        out[key] = value
+    return out
+
+
+def parse_json(body: bytes) -> Any:
+    """The decoded body; RequestError (400) for anything but one strict JSON document."""
+    try:
+        return json.loads(body, object_pairs_hook=_unique_keys)
+    except RequestError:
+        raise
+    except RecursionError:
+        raise RequestError("the request body is nested too deeply") from None
+    except ValueError as e:  # also UnicodeDecodeError: bytes that are not UTF-8
+        raise RequestError(f"the request body is not JSON ({e})") from None
+
+
+async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: float = BODY_TIMEOUT_S) -> bytes:
+    """The body of a Starlette request, refused with 413 past `max_bytes` (before reading, when
+    Content-Length says so) and with 408 when it takes longer than `timeout_s` to arrive."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            size = int(declared)
+        except ValueError:
+            raise RequestError(f"Content-Length {declared!r} is not a number") from None
+        if size > max_bytes:
+            raise RequestError(f"the body of {size} bytes exceeds the limit of {max_bytes} bytes", 413)
+
+    async def collect(chunks: AsyncIterator[bytes]) -> bytes:
+        parts, total = [], 0
+        async for chunk in chunks:
+            total += len(chunk)
+            if total > max_bytes:
+                raise RequestError(f"the body exceeds the limit of {max_bytes} bytes", 413)
+            parts.append(chunk)
+        return b"".join(parts)
+
+    try:
+        return await asyncio.wait_for(collect(request.stream()), timeout_s)
+    except asyncio.TimeoutError:
+        raise RequestError(f"the body did not arrive within {timeout_s:g} s", 408) from None
+
+
+async def parse_body(request: Any, max_bytes: int, timeout_s: float) -> Any:
+    body = await read_body(request, max_bytes, timeout_s)
+    if len(body) <= PARSE_INLINE_BYTES:
+        return parse_json(body)
+    # a large document takes tens of milliseconds to parse: not on the loop that serves everyone
+    return await asyncio.get_running_loop().run_in_executor(None, parse_json, body)
+
+
+def api_token(token: Optional[str] = None) -> Optional[str]:
+    """The bearer token the API requires: `token`, else the PISHGU_API_TOKEN variable, else None (open)."""
+    token = os.environ.get(TOKEN_ENV) if token is None else token
+    if token is not None and (not token or len(token) < 16 or not token.isprintable() or " " in token):
+        raise PishguError(f"an API token must be at least 16 printable characters without spaces ({TOKEN_ENV})")
+    return token or None
+
+
+def check_token(headers: Mapping[str, str], token: Optional[str]) -> None:
+    """RequestError 401 unless the request carries ``Authorization: Bearer <token>`` (when one is set)."""
+    if token is None:
+        return
+    given = headers.get("authorization", "")
+    scheme, _, value = given.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
+        raise RequestError("missing or wrong bearer token (Authorization: Bearer ...)", 401,
+                           {"WWW-Authenticate": "Bearer"})
+
+
+def error_status(error: BaseException) -> int:
+    """HTTP status of a failure: the caller's input 400 (or the RequestError's own), what the model made of it
+    422, no memory 503 (retry later, elsewhere), anything else 500."""
+    if isinstance(error, RequestError):
+        return error.status
+    if isinstance(error, InputError):
+        return 400
+    if isinstance(error, PishguError):
+        return 422
+    if isinstance(error, MemoryError):
+        return 503
+    return 500
+
+
+def error_text(error: BaseException) -> str:
+    if isinstance(error, PishguError):
+        return str(error)
+    return f"internal error ({type(error).__name__}: {str(error)[:200]})"
+
+
+def to_json_bytes(payload: Any) -> bytes:
+    """JSON that never fails on text: non-ASCII (lone surrogates included) is escaped."""
+    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+
+
+def count_subjects(frame: Any) -> int:
+    return len(frame) if isinstance(frame, (list, dict)) else 0
+
+
+def check_subjects(frames: List[Any], limit: int) -> None:
+    total = sum(count_subjects(frame) for frame in frames)
+    if total > limit:
+        raise RequestError(f"{total} subjects in one request exceed the limit of {limit}")
+
+
+def frames_of(request: Any, t_in: int) -> Tuple[List[Any], bool]:
+    """The frames of a ``POST /predict`` document and whether it was the many-frames form:
+    ``{"positions": [...]}`` or ``{"tracks": {...}}`` (one frame) or ``{"frames": [frame, ...]}`` with each
+    frame a list of subjects (positions) or an object {id: track} (tracks)."""
+    keys = {"positions", "tracks", "frames"}
+    if not isinstance(request, dict) or len(keys & set(request)) != 1 or len(request) != 1:
+        raise RequestError('expected a JSON object with one key, "positions": [[[x, y], ...], ...] (subjects of '
+                           f'{t_in} positions, oldest first), "tracks": {{id: [[x, y], ...]}} or "frames": '
+                           '[frame, ...] (each frame a positions list or a tracks object)')
+    if "frames" in request:
+        frames = request["frames"]
+        if not isinstance(frames, list):
+            raise RequestError(f'"frames" must be a list of frames, got {type(frames).__name__}')
+        if len(frames) > MAX_FRAMES:
+            raise RequestError(f"{len(frames)} frames in one request exceed the limit of {MAX_FRAMES}")
+        for k, frame in enumerate(frames):
+            if not isinstance(frame, (list, dict)):
+                raise RequestError(f"frame {k} must be a list of subjects or an object {{id: track}}, got "
+                                   f"{type(frame).__name__}")
+        return frames, True
+    if "tracks" in request:
+        if not isinstance(request["tracks"], dict):
+            raise RequestError(f'"tracks" must be an object {{id: [[x, y], ...]}}, got '
+                               f'{type(request["tracks"]).__name__}')
+        return [request["tracks"]], False
+    if not isinstance(request["positions"], list):
+        raise RequestError(f'"positions" must be a list of subjects, got {type(request["positions"]).__name__}')
+    return [request["positions"]], False

@@ -1,0 +1,286 @@
+"""Server-side camera streams for `pishgu_edge.serve`: ``POST /streams`` and ``handle.streams.remote(...)``.
+
+A camera (or a gateway for many) sends detections, not histories::
+
+    {"cameras": {camera_id: {"time": t, "detections": {track_id: [x, y], ...}}, ...}}
+
+and gets, per camera, what `TrackStream.update` returns: ``{"time", "times", "predictions": {track_id:
+[[x, y], ...]}, "coasting": [...], "restarted": [...], "new_stream": bool}`` (or ``{"error", "status"}``
+for that camera alone).
+
+Ownership: cameras are hashed (CRC-32 of the id) onto a fixed number of shards; each shard is one named Ray
+actor (`CameraShard`) that alone holds the `TrackStream` of each of its cameras, so every update of a camera
+reaches the one place that has its state, whichever replica took the request. The updates of all the cameras
+of one request that land on one shard are predicted together, one `Predictor.predict_frames` call.
+
+Lost state is announced, never mixed: a camera whose stream this request had to create (first contact, the
+shard actor restarted or was re-created after its owner died, the camera was evicted as idle) answers
+``"new_stream": true``; its tracks start from scratch. Bounds (per shard actor): `max_cameras` cameras,
+`max_tracks` live tracks per camera, cameras unseen for `idle_s` seconds evicted.
+"""
+import asyncio
+import collections
+import hashlib
+import json
+import math
+import numbers
+import threading
+import time
+import uuid
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+
+from .errors import PishguError
+from .predictor import Predictor
+from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text
+from .tracks import TrackStream
+
+DEFAULT_SHARDS = 2
+DEFAULT_MAX_CAMERAS = 4096  # per shard actor
+DEFAULT_MAX_TRACKS = 256  # per camera
+DEFAULT_IDLE_S = 60.0
+# A shard waits this long for the updates it predicts together; far beyond one request's work.
+_GATHER_TIMEOUT_S = 60.0
+# How long a replica keeps retrying a shard that is restarting before answering its cameras 503.
+_SHARD_RETRY_S = 10.0
+
+
+def shard_of(camera_id: str, shards: int) -> int:
+    """The shard of a camera: stable across processes and restarts (not Python's salted hash)."""
+    return zlib.crc32(camera_id.encode("utf-8")) % shards
+
+
+def parse_cameras(request: Any, max_subjects: int) -> Dict[str, Tuple[float, Dict[str, Any]]]:
+    """``{camera_id: (time, detections)}`` of a ``/streams`` document; RequestError for the request as a whole
+    (a camera's own detections are checked by its stream, which answers for that camera alone)."""
+    if not isinstance(request, dict) or set(request) != {"cameras"} or not isinstance(request["cameras"], dict):
+        raise RequestError('expected {"cameras": {camera_id: {"time": t, "detections": {track_id: [x, y]}}}}')
+    cameras = request["cameras"]
+    if len(cameras) > MAX_CAMERAS:
+        raise RequestError(f"{len(cameras)} cameras in one request exceed the limit of {MAX_CAMERAS}")
+    out, total = {}, 0
+    for camera_id, update in cameras.items():
+        if not isinstance(update, dict) or set(update) != {"time", "detections"}:
+            raise RequestError(f'camera {json.dumps(camera_id)}: expected {{"time": t, "detections": {{...}}}}')
+        t, detections = update["time"], update["detections"]
+        if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
+            raise RequestError(f"camera {json.dumps(camera_id)}: time must be a finite number (seconds)")
+        if not isinstance(detections, dict):
+            raise RequestError(f'camera {json.dumps(camera_id)}: "detections" must be an object {{track_id: [x, y]}}')
+        total += len(detections)
+        out[str(camera_id)] = (float(t), detections)
+    if total > max_subjects:
+        raise RequestError(f"{total} detections in one request exceed the limit of {max_subjects}")
+    return out
+
+
+def stream_answer(result: Any, new_stream: bool) -> Dict[str, Any]:
+    """The JSON form of a `StreamResult`."""
+    ids = [str(i) for i in result.ids]
+    return {"time": result.time, "times": result.times.tolist(),
+            "predictions": dict(zip(ids, result.positions.tolist())),
+            "coasting": [i for i, c in zip(ids, result.coasting.tolist()) if c],
+            "restarted": [str(i) for i in result.restarted], "new_stream": new_stream}
+
+
+class _Gather:
+    """One `predict_frames` for the updates of many streams: each update runs in its own thread; its
+    predict_fn parks the windows here and waits; when every update has either parked or finished without
+    predicting, the last one runs the model for all and wakes the others."""
+
+    def __init__(self, predictor: Predictor, count: int) -> None:
+        self._predictor = predictor
+        self._cond = threading.Condition()
+        self._pending = count
+        self._windows: Dict[int, np.ndarray] = {}
+        self._results: Dict[int, Any] = {}
+
+    def predict(self, index: int, windows: np.ndarray) -> np.ndarray:
+        with self._cond:
+            self._windows[index] = windows
+            self._arrive()
+            deadline = time.monotonic() + _GATHER_TIMEOUT_S
+            while index not in self._results:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"the shared prediction did not come within {_GATHER_TIMEOUT_S:g} s")
+                self._cond.wait(left)
+            out = self._results.pop(index)
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def finished(self) -> None:
+        with self._cond:
+            self._arrive()
+
+    def _arrive(self) -> None:
+        self._pending -= 1
+        if self._pending or not self._windows:
+            return
+        order = sorted(self._windows)
+        frames = [self._windows[k] for k in order]
+        try:
+            futures: List[Any] = self._predictor.predict_frames(frames)
+        except Exception:  # noqa: BLE001 - find the frame that fails; the others still get theirs
+            futures = []
+            for frame in frames:
+                try:
+                    futures.append(self._predictor.predict(frame))
+                except Exception as e:  # noqa: BLE001 - that camera's update answers it
+                    futures.append(e)
+        self._results.update(zip(order, futures))
+        self._windows.clear()
+        self._cond.notify_all()
+
+
+class _Camera:
+    __slots__ = ("stream", "ask", "seen")
+
+    def __init__(self, stream_options: Mapping[str, Any], predictor: Predictor) -> None:
+        self.ask: Optional[Callable[[np.ndarray], np.ndarray]] = None
+        spec = predictor.spec
+        # predict_fn is fixed per stream: it forwards to this update's gather
+        self.stream = TrackStream(lambda windows: self.ask(windows), spec.t_in, spec.t_out, spec.fps,
+                                  **stream_options)
+        self.seen = 0.0
+
+
+class CameraShard:
+    """The streams of one shard's cameras and the Predictor that serves them (a Ray actor in the service;
+    a plain object in tests). `update` is called by one request at a time (the actor runs its calls in order)."""
+
+    def __init__(self, model: str, threads: int = 1, max_speed: Optional[float] = None,
+                 max_subjects: int = 20_000, max_cameras: int = DEFAULT_MAX_CAMERAS,
+                 max_tracks: int = DEFAULT_MAX_TRACKS, idle_s: float = DEFAULT_IDLE_S) -> None:
+        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=max_subjects)
+        self.max_cameras, self.idle_s = max_cameras, idle_s
+        self._stream_options = {"max_tracks": max_tracks, "max_speed": self.predictor.max_speed}
+        self._cameras: "collections.OrderedDict[str, _Camera]" = collections.OrderedDict()  # least recent first
+        self._pool = ThreadPoolExecutor(max_workers=MAX_CAMERAS, thread_name_prefix="camera")
+        self.incarnation = uuid.uuid4().hex[:12]  # tells a restarted shard from the one before
+
+    def stats(self) -> Dict[str, Any]:
+        return {"cameras": len(self._cameras), "incarnation": self.incarnation,
+                "tracks": sum(len(c.stream) for c in self._cameras.values())}
+
+    def _evict_idle(self, now: float) -> None:
+        while self._cameras:
+            camera = next(iter(self._cameras.values()))
+            if camera.seen >= now - self.idle_s:
+                break
+            self._cameras.popitem(last=False)
+
+    def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]]) -> Dict[str, Dict[str, Any]]:
+        now = time.monotonic()
+        self._evict_idle(now)
+        answers: Dict[str, Dict[str, Any]] = {}
+        work: List[Tuple[str, _Camera, bool, float, Mapping[str, Any]]] = []
+        for camera_id, (t, detections) in cameras.items():
+            camera = self._cameras.get(camera_id)
+            new = camera is None
+            if new:
+                if len(self._cameras) >= self.max_cameras:
+                    answers[camera_id] = {"error": f"this shard already holds {self.max_cameras} cameras; retry "
+                                          "later (idle cameras are evicted)", "status": 503}
+                    continue
+                camera = self._cameras[camera_id] = _Camera(self._stream_options, self.predictor)
+            camera.seen = now
+            self._cameras.move_to_end(camera_id)
+            work.append((camera_id, camera, new, t, detections))
+        gather = _Gather(self.predictor, len(work))
+
+        def run(index: int, camera: _Camera, new: bool, t: float, detections: Mapping[str, Any]) -> Dict[str, Any]:
+            asked = [False]
+
+            def ask(windows: np.ndarray) -> np.ndarray:
+                asked[0] = True
+                return gather.predict(index, windows)
+
+            camera.ask = ask
+            try:
+                return stream_answer(camera.stream.update(t, detections), new)
+            except Exception as e:  # noqa: BLE001 - this camera's answer; the others go on
+                return {"error": error_text(e), "status": error_status(e), "new_stream": new}
+            finally:
+                if not asked[0]:
+                    gather.finished()
+
+        futures = [self._pool.submit(run, k, camera, new, t, d) for k, (_, camera, new, t, d) in enumerate(work)]
+        for (camera_id, *_), future in zip(work, futures):
+            answers[camera_id] = future.result()
+        return answers
+
+
+def _options_digest(options: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(options, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+class ShardRouter:
+    """In each replica: sends each camera's update to the actor of its shard (created on first use, named,
+    so that every replica finds the same one), all shards at once, and merges their answers."""
+
+    def __init__(self, prefix: str, shards: int, shard_options: Mapping[str, Any]) -> None:
+        import ray
+
+        if isinstance(shards, bool) or not isinstance(shards, int) or shards < 1:
+            raise PishguError(f"stream_shards must be an integer >= 1, got {shards!r}")
+        self._ray = ray
+        self.shards = shards
+        self._options = dict(shard_options)
+        self._prefix = f"pishgu-streams:{prefix}:{_options_digest(self._options)}"
+        self._actor_class = ray.remote(CameraShard)
+        self._actors: Dict[int, Any] = {}
+
+    def _actor(self, shard: int) -> Any:
+        actor = self._actors.get(shard)
+        if actor is None:
+            # owned by the replica that creates it: if that replica dies, so does the shard, and the next
+            # call re-creates it (its cameras are told: new_stream); restarts cover the actor's own death
+            actor = self._actor_class.options(
+                name=f"{self._prefix}:{shard}", get_if_exists=True, max_restarts=-1, max_task_retries=0,
+                num_cpus=0, max_concurrency=1, scheduling_strategy="SPREAD").remote(**self._options)
+            self._actors[shard] = actor
+        return actor
+
+    async def _call(self, shard: int, cameras: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
+        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
+
+        deadline = time.monotonic() + _SHARD_RETRY_S
+        while True:
+            try:
+                return await self._actor(shard).update.remote(cameras)
+            except (ActorDiedError, ActorUnavailableError, RayActorError) as e:
+                if isinstance(e, ActorDiedError) or not isinstance(e, ActorUnavailableError):
+                    self._actors.pop(shard, None)  # gone for good: the next try creates it anew
+                if time.monotonic() > deadline:
+                    message = f"the stream shard of these cameras is unavailable ({type(e).__name__}); retry"
+                    return {camera_id: {"error": message, "status": 503} for camera_id in cameras}
+                await asyncio.sleep(0.2)
+
+    async def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]]) -> Dict[str, Dict[str, Any]]:
+        parts: Dict[int, Dict[str, Any]] = {}
+        for camera_id, update in cameras.items():
+            parts.setdefault(shard_of(camera_id, self.shards), {})[camera_id] = update
+        answers: Dict[str, Dict[str, Any]] = {}
+        for part in await asyncio.gather(*(self._call(shard, part) for shard, part in parts.items())):
+            answers.update(part)
+        return {camera_id: answers[camera_id] for camera_id in cameras}  # in the request's order
+
+    def stats(self) -> List[Dict[str, Any]]:
+        return self._ray.get([self._actor(shard).stats.remote() for shard in range(self.shards)], timeout=30)
+
+
+def check_stream_options(max_cameras: Any, max_tracks: Any, idle_s: Any) -> None:
+    for name, value in (("stream_max_cameras", max_cameras), ("stream_max_tracks", max_tracks)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise PishguError(f"{name} must be an integer >= 1, got {value!r}")
+    if isinstance(idle_s, bool) or not isinstance(idle_s, (int, float)) or not 0 < idle_s < math.inf:
+        raise PishguError(f"stream_idle_s must be a number of seconds > 0, got {idle_s!r}")
+
+
+__all__ = ["CameraShard", "ShardRouter", "parse_cameras", "shard_of", "stream_answer", "DEFAULT_SHARDS",
+           "DEFAULT_MAX_CAMERAS", "DEFAULT_MAX_TRACKS", "DEFAULT_IDLE_S"]
