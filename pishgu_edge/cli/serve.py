@@ -18,6 +18,7 @@ import sys
 import time
 from typing import MutableMapping
 
+from ..errors import PishguError
 from .args import add_threads, positive_int
 
 
@@ -89,7 +90,6 @@ def run(args: argparse.Namespace) -> int:
     if local:
         local_ray_environment(os.environ)  # before Ray is imported: it reads them once
     from .. import serve as deployment  # PishguError (exit 2) if Ray Serve is not installed
-    from ..errors import PishguError
 
     token = None
     if args.api_token_file:
