@@ -21,7 +21,8 @@ class StreamResult:
         observed: int64 ``(n,)``, real (not padded) samples in each window (``t_in``
             unless ``min_history < t_in``).
         coasting: bool ``(n,)``, True for a track missing from the current model frame whose
-            last prediction is carried on (``retime=True`` only; all False otherwise).
+            last prediction is carried on (``retime=True`` only, and only within that
+            prediction's horizon; all False otherwise).
         age: float64 ``(n,)``, seconds from the instant each track's prediction was made to
             ``time`` (0 unless ``retime=True``).
         restarted: tuple of the track ids this update restarted because a detection implied
