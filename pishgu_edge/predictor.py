@@ -15,6 +15,10 @@ from .tracks import TrackStream
 # Default bound on the subjects of one call: above the densest plausible frame (140,000 pedestrians over
 # 300 m x 300 m, ~1 GB peak RSS, a few seconds), below what exhausts a small machine (1M: 4.6 GB, 19 s).
 MAX_SUBJECTS = 200_000
+# A model with a radius runs frames larger than this in blocks of as many subjects (plus their neighbours), so
+# that peak memory does not grow with the frame (40,000 co-located subjects: 303 -> ~200 MB); smaller frames,
+# every frame of the measured tables, run in one call.
+BLOCK_ROWS = 8192
 # onnxruntime's own log: errors only (warnings of a foreign model would land in the host's output).
 LOG_SEVERITY = 3
 
@@ -253,6 +257,9 @@ class Predictor:
             return np.zeros((0, self.spec.t_out, 2), positions.dtype)
         feed, origin = self._feed(positions, frame_index)
         future = self._threads.run(feed, frame_index) if session is None and self._threads is not None else None
+        if future is None and NEIGHBOURS_NAME in feed and len(positions) > BLOCK_ROWS:
+            future = _run_in_row_blocks(session or self._session, feed, BLOCK_ROWS,
+                                        _spatial_order(positions[:, -1], self.spec.neighbour_radius, frame_index))
         if future is None:
             future = (session or self._session).run([OUTPUT_NAME], feed)[0]
         if not np.logical_and.reduce(np.isfinite(future), axis=None):  # (not .all(): its Python wrapper costs)
@@ -274,6 +281,57 @@ class Predictor:
         if self._threads is None or len(arrays) < 2:
             return [self._infer(array) for array in arrays]
         return self._threads.each(lambda array, session: self._infer(array, session=session), arrays)
+
+
+def _spatial_order(last: np.ndarray, radius: float, frame_index: Optional[np.ndarray]) -> np.ndarray:
+    """Subjects ordered frame by frame along a Z-curve of radius-sized cells, so that a run of them is a compact
+    patch whose neighbours mostly lie inside it."""
+    cells = np.floor((last - last.min(0)) / radius)
+    cells = np.clip(cells, 0, 0xFFFF).astype(np.uint64)  # beyond 65,536 cells a side: coarser, still correct
+
+    def spread(v):  # 16 bits -> every other bit of 32
+        v = (v | (v << np.uint64(8))) & np.uint64(0x00FF00FF)
+        v = (v | (v << np.uint64(4))) & np.uint64(0x0F0F0F0F)
+        v = (v | (v << np.uint64(2))) & np.uint64(0x33333333)
+        return (v | (v << np.uint64(1))) & np.uint64(0x55555555)
+
+    z = spread(cells[:, 0]) | (spread(cells[:, 1]) << np.uint64(1))
+    return np.lexsort((z,) if frame_index is None else (z, frame_index))
+
+
+def _run_in_row_blocks(session: "_CheckedSession", feed: Dict[str, np.ndarray], rows: int,
+                       order: np.ndarray) -> np.ndarray:
+    """A model with a radius run on blocks of ``rows`` subjects (consecutive in ``order``, a spatial order), each
+    with just the neighbours its lists name: the run's intermediate tensors grow with the block, not the frame, so
+    peak memory stays bounded for any frame.
+
+    A subject's prediction reads only its own track and its listed neighbours' tracks (one GIN layer over the
+    lists), so each block's rows get what the whole frame gives them, to float32 rounding. The neighbours ride
+    along as extra rows without lists of their own; their outputs are dropped."""
+    positions, lists = feed[INPUT_NAME], feed[NEIGHBOURS_NAME]
+    n = len(positions)
+    future = None
+    local = np.full(n, -1, np.int64)
+    for start in range(0, n, rows):
+        block = order[start:start + rows]
+        listed = lists[block]
+        extra = np.setdiff1d(listed[listed >= 0], block)  # sorted, unique, outside the block
+        take = np.concatenate([block, extra])
+        local[take] = np.arange(len(take))
+        sub = {INPUT_NAME: positions[take],
+               NEIGHBOURS_NAME: np.concatenate([np.where(listed >= 0, local[listed], -1),
+                                                np.full((len(extra), lists.shape[1]), -1, lists.dtype)])}
+        local[take] = -1
+        if OFFSETS_NAME in feed:
+            sub[OFFSETS_NAME] = np.concatenate([feed[OFFSETS_NAME][block],
+                                                np.zeros((len(extra),) + feed[OFFSETS_NAME].shape[1:], np.float32)])
+        for name, value in feed.items():  # anything else (a context input) as given
+            sub.setdefault(name, value)
+        part = session.run([OUTPUT_NAME], sub)[0][:len(block)]
+        if future is None:
+            future = np.empty((n,) + part.shape[1:], part.dtype)
+        future[block] = part
+    return future
 
 
 def _by_id(future: Any, ids: Optional[List[Hashable]]):
