@@ -39,55 +39,57 @@ from pishgu_edge.neighbours import neighbour_lists
 FRAMES = ("absolute", "last", "heading")
 
 
-def _help(text: str, **extra) -> dict:
-    """Field metadata: the help text of the generated command-line flag (export/train.py)."""
+def field_help(text: str, **extra) -> dict:
+    """Field metadata: the help text of the generated command-line flag (export/train.py); ``cli=False`` keeps a
+    field off the command line, ``per_domain`` / ``reproduce`` are read by the training CLI."""
     return {"help": text, **extra}
+
 
 
 @dataclass(frozen=True)
 class PishguConfig:
-    t_in: int = field(default=8, metadata=_help("observed steps (set by the domain)", cli=False))
-    t_out: int = field(default=12, metadata=_help("predicted steps (set by the domain)", cli=False))
-    frame: str = field(default="absolute", metadata=_help(
+    t_in: int = field(default=8, metadata=field_help("observed steps (set by the domain)", cli=False))
+    t_out: int = field(default=12, metadata=field_help("predicted steps (set by the domain)", cli=False))
+    frame: str = field(default="absolute", metadata=field_help(
         "coordinates the network sees: absolute (the authors'), last (offsets from each subject's last "
         "position) or heading (those offsets rotated so the last step points along +x)", choices=FRAMES))
-    cv_residual: bool = field(default=False, metadata=_help("predict a residual over constant velocity"))
-    output_activation: bool = field(default=True, metadata=_help(
+    cv_residual: bool = field(default=False, metadata=field_help("predict a residual over constant velocity"))
+    output_activation: bool = field(default=True, metadata=field_help(
         "leaky ReLU on the final output (the authors' release has it)"))
-    negative_slope: float = field(default=0.01, metadata=_help("leaky ReLU slope"))
+    negative_slope: float = field(default=0.01, metadata=field_help("leaky ReLU slope"))
     # extra_i = MLP2(sum_{j != i, same frame} exp(-d_ij / range) phi(r_ij)), with r_ij j's last position
     # and last step relative to i's, in i's heading frame (positions / range).
-    interaction: int = field(default=0, metadata=_help(
+    interaction: int = field(default=0, metadata=field_help(
         "neighbour-interaction term of hidden width H (0 = off, the paper's network); needs frame heading"))
-    interaction_range: float = field(default=10.0, metadata=_help(
+    interaction_range: float = field(default=10.0, metadata=field_help(
         "interaction distance scale R in the model's units (weights exp(-d / R))"))
-    interaction_step_scale: float = field(default=1.0, metadata=_help(
+    interaction_step_scale: float = field(default=1.0, metadata=field_help(
         "factor on the relative last step fed to the interaction term"))
     # Locality: with a radius R > 0 the GIN sum and the interaction term run over each subject's
     # max_neighbours nearest others closer than R (pishgu_edge.neighbours), so a subject farther
     # than R has exactly no influence, and cost is linear in n. 0 = the whole frame (the paper's).
     # Shrinkage towards constant velocity: the learned residual times this (1 = as trained). Chosen after
     # training on held-out data sets (experiments/shrink.py); folded into the last layer, no inference cost.
-    residual_scale: float = field(default=1.0, metadata=_help(
+    residual_scale: float = field(default=1.0, metadata=field_help(
         "scale of the learned residual over the kinematic base (needs cv_residual; 1 = as trained; 0 trains a "
         "model that only weighs its kinematic_choice baselines)"))
     # Speed normalisation: the heading frame divided by each subject's last step length (at least
     # speed_floor units per step), so a fast and a slow walker on the same path look the same.
-    speed_floor: float = field(default=0.0, metadata=_help(
+    speed_floor: float = field(default=0.0, metadata=field_help(
         "heading frame scaled by 1 / max(last step length, this) in units per step (0 = off)"))
     # Behind a tracker the last step is the noisiest thing in a track: the velocity that sets the heading frame,
     # the speed scale, the interaction step and the constant-velocity residual can be taken over k steps.
-    velocity_steps: int = field(default=1, metadata=_help(
+    velocity_steps: int = field(default=1, metadata=field_help(
         "steps over which the velocity behind the heading frame, speed scale, interaction and CV residual is "
         "measured ((p[-1] - p[-1-k]) / k; 1 = the last step)"))
     # The residual is then over a per-subject mix of kinematic predictions that the network weighs (softmax of
     # one linear layer on its last features), e.g. long-window CV for a jittery track, CA on a curve.
-    kinematic_choice: str = field(default="", metadata=_help(
+    kinematic_choice: str = field(default="", metadata=field_help(
         "comma list of baselines (pishgu_edge.metrics: cv<k>, ca<k>) whose per-subject softmax mix, chosen by "
         "the network, replaces constant velocity under the residual (needs cv_residual; empty = off)"))
-    neighbour_radius: float = field(default=0.0, metadata=_help(
+    neighbour_radius: float = field(default=0.0, metadata=field_help(
         "neighbourhood radius R in the model's units (0 = every subject of the frame, the paper's GIN)"))
-    max_neighbours: int = field(default=16, metadata=_help("at most this many nearest neighbours within R"))
+    max_neighbours: int = field(default=16, metadata=field_help("at most this many nearest neighbours within R"))
 
     def __post_init__(self):
         if self.frame not in FRAMES:

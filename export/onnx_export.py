@@ -5,6 +5,16 @@ same order and under the same names: `to_frame`, `interaction_term`, `encode`, `
 `pair_conv`, `head`; `blocks` chains them and `tests/test_onnx.py` checks each block's output against
 its torch method. A model change is one edit in model.py and the matching edit here.
 
+Where a graph block does more or less than the method of the same name, and why:
+
+| graph block | torch | difference |
+|---|---|---|
+| `to_frame` | `Pishgu.to_frame` | returns the linear map into the frame (`FrameView.pre`) instead of applying it: its consumers fold it |
+| `encode` | `Pishgu.features` + `encode` | the GIN's last activation only; its reshape to (n, T_in, 2) is folded into `first_conv` |
+| `first_conv` | `step_displacements` + `first_conv` | the step displacements are a fixed product folded into the patch product |
+| `cbam` (last) | `CBAM` | returns (gated, gate): the last spatial gate scales the head's outputs, not the 256 channels |
+| `head` | `head` + `kinematic_base` + `cumsum` + `from_frame` | one block: the cumulative sum, the kinematic base and the way back to world axes are fixed products |
+
 Channels-last like the module; on top of it, what the graph folds: every consumer of the frame
 change is linear, so it folds into their weights; the steps and the GIN's activation share the first
 conv's patch product; CBAM's spatial attention is a banded matrix with BatchNorm folded in; the
@@ -25,7 +35,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from pishgu_edge.card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
-from pishgu_edge.neighbours import neighbour_lists, neighbour_offsets
+from pishgu_edge.predictor import graph_feed
 
 from .model import CBAM, INTERACTION_TINY, Pishgu, PishguConfig, conv_rows
 
@@ -528,17 +538,12 @@ def attach_card(proto: onnx.ModelProto, spec: ModelSpec) -> onnx.ModelProto:
 
 
 def graph_inputs(config: PishguConfig, positions: np.ndarray, context: Optional[np.ndarray] = None) -> dict:
-    """The graph's inputs for one frame: positions, the context subjects where the graph takes them (none by
-    default), and the neighbour lists where the model has a radius."""
-    feed = {INPUT_NAME: positions}
-    if config.takes_context:
-        feed[CONTEXT_NAME] = np.zeros((0,) + positions.shape[1:], np.float32) if context is None else context
-    if config.neighbour_radius:
-        lists = neighbour_lists(positions[:, -1], config.neighbour_radius, config.max_neighbours)
-        feed[NEIGHBOURS_NAME] = lists
-        if config.interaction:
-            feed[OFFSETS_NAME] = neighbour_offsets(positions[:, -1], lists)
-    return feed
+    """The graph's inputs for one frame of raw positions (what torch sees too): `pishgu_edge.predictor.graph_feed`,
+    with no context subjects by default where the graph takes them."""
+    if config.takes_context and context is None:
+        context = np.zeros((0,) + positions.shape[1:], np.float32)
+    return graph_feed(positions, config.neighbour_radius, config.max_neighbours, bool(config.interaction),
+                      context if config.takes_context else None)
 
 
 def compare(model: Pishgu, proto: onnx.ModelProto, sizes=(1, 2, 3, 17, 158, 248, 1024), seed: int = 0,

@@ -40,7 +40,7 @@ from pishgu_edge.predictor import Predictor
 from pishgu_edge.windows import Windows, concat_windows
 
 from .data import Augment, SceneBatcher
-from .model import Pishgu, PishguConfig, count_parameters
+from .model import Pishgu, PishguConfig, count_parameters, field_help
 
 DEFAULT_DATA = Path("../shared/data")  # relative to the working directory: run from the checkout
 DEFAULT_RUNS = Path("runs")
@@ -59,39 +59,35 @@ DOMAIN_DEFAULTS = {"eth_ucy": {"epochs": 60, "batch_scenes": 64},
 # --------------------------------------------------------------------------------------------
 # Options: one frozen dataclass holding the model's config; the CLI flags are generated from both
 # --------------------------------------------------------------------------------------------
-def _help(text: str, **extra) -> dict:
-    return {"help": text, **extra}
-
-
 @dataclass(frozen=True)
 class TrainOptions:
     # The network (t_in and t_out are replaced by the domain's); its fields are flags too (--frame, ...).
     model: PishguConfig = field(default_factory=PishguConfig.edge)
-    epochs: int = field(default=60, metadata=_help("passes over the training scenes", per_domain=True))
-    lr: float = field(default=3e-3, metadata=_help("peak learning rate (AdamW)"))
-    batch_scenes: int = field(default=64, metadata=_help("scenes per step", per_domain=True))
-    seed: int = field(default=0, metadata=_help("seed of initialisation, shuffling and augmentation"))
-    augment: str = field(default="rotate,reflect", metadata=_help(
+    epochs: int = field(default=60, metadata=field_help("passes over the training scenes", per_domain=True))
+    lr: float = field(default=3e-3, metadata=field_help("peak learning rate (AdamW)"))
+    batch_scenes: int = field(default=64, metadata=field_help("scenes per step", per_domain=True))
+    seed: int = field(default=0, metadata=field_help("seed of initialisation, shuffling and augmentation"))
+    augment: str = field(default="rotate,reflect", metadata=field_help(
         "scene-level augmentation: comma list of rotate, reflect, or none"))
-    aug_scale: float = field(default=0.0, metadata=_help("random scale 1 +- S"))
-    aug_translate: float = field(default=0.0, metadata=_help("random shift sigma"))
-    aug_noise: float = field(default=0.0, metadata=_help("input noise sigma"))
-    aug_noise_max: float = field(default=0.0, metadata=_help(
+    aug_scale: float = field(default=0.0, metadata=field_help("random scale 1 +- S"))
+    aug_translate: float = field(default=0.0, metadata=field_help("random shift sigma"))
+    aug_noise: float = field(default=0.0, metadata=field_help("input noise sigma"))
+    aug_noise_max: float = field(default=0.0, metadata=field_help(
         "per scene, extra input noise of a sigma drawn uniformly in [0, this] (clean and tracker-like inputs)"))
-    aug_noise_corr: float = field(default=0.0, metadata=_help(
+    aug_noise_corr: float = field(default=0.0, metadata=field_help(
         "AR(1) coefficient of the input noise along time (0 = white; jitter that lasts a few steps)"))
-    aug_smooth: float = field(default=0.0, metadata=_help(
+    aug_smooth: float = field(default=0.0, metadata=field_help(
         "per scene, Gaussian time smoothing of the whole window, width uniform in [0, this] steps"))
-    loss: str = field(default="l2", metadata=_help(
+    loss: str = field(default="l2", metadata=field_help(
         "l2: mean L2 displacement (ADE); l2sum: summed over steps; mse; smoothl1", choices=LOSSES))
-    huber_beta: float = field(default=0.1, metadata=_help("beta of smoothl1"))
-    weight_decay: float = field(default=0.0, metadata=_help("AdamW decoupled decay"))
-    schedule: str = field(default="cosine", metadata=_help("learning-rate schedule", choices=SCHEDULES))
-    warmup_epochs: int = field(default=0, metadata=_help("linear warm-up epochs"))
-    clip: float = field(default=1.0, metadata=_help("gradient norm clip (0 = off)"))
-    ema: float = field(default=0.0, metadata=_help(
+    huber_beta: float = field(default=0.1, metadata=field_help("beta of smoothl1"))
+    weight_decay: float = field(default=0.0, metadata=field_help("AdamW decoupled decay"))
+    schedule: str = field(default="cosine", metadata=field_help("learning-rate schedule", choices=SCHEDULES))
+    warmup_epochs: int = field(default=0, metadata=field_help("linear warm-up epochs"))
+    clip: float = field(default=1.0, metadata=field_help("gradient norm clip (0 = off)"))
+    ema: float = field(default=0.0, metadata=field_help(
         "exponential moving average of weights per step (0 = off); validated and exported"))
-    threads: int = field(default=1, metadata=_help("torch threads", reproduce=False))
+    threads: int = field(default=1, metadata=field_help("torch threads", reproduce=False))
 
     def __post_init__(self):
         if self.loss not in LOSSES:

@@ -238,15 +238,10 @@ class Predictor:
             # the mean's own sum and division, without np.mean's Python-level wrapper (a few us a call)
             last_sum = np.add.reduce(positions[:, -1], axis=0, dtype=np.float64)
             origin = (last_sum / len(positions)).astype(positions.dtype)
-        feed = {INPUT_NAME: (positions if origin is None else positions - origin).astype(np.float32, copy=False)}
-        if self._takes_context:
-            feed[CONTEXT_NAME] = self._no_context
-        if spec.neighbour_radius > 0:  # neighbours from the caller's own precision
-            last = positions[:, -1]
-            lists = neighbour_lists(last, spec.neighbour_radius, spec.max_neighbours, frame_index)
-            feed[NEIGHBOURS_NAME] = lists
-            if self._wants_offsets:
-                feed[OFFSETS_NAME] = neighbour_offsets(last, lists)
+        shifted = (positions if origin is None else positions - origin).astype(np.float32, copy=False)
+        # neighbours from the caller's own precision (unshifted positions)
+        feed = graph_feed(shifted, spec.neighbour_radius, spec.max_neighbours, self._wants_offsets,
+                          self._no_context if self._takes_context else None, frame_index, positions[:, -1])
         return feed, origin
 
     def _infer(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None,
@@ -281,6 +276,25 @@ class Predictor:
         if self._threads is None or len(arrays) < 2:
             return [self._infer(array) for array in arrays]
         return self._threads.each(lambda array, session: self._infer(array, session=session), arrays)
+
+
+def graph_feed(positions: np.ndarray, radius: float, max_neighbours: int, wants_offsets: bool,
+               context: Optional[np.ndarray] = None, frame_index: Optional[np.ndarray] = None,
+               last: Optional[np.ndarray] = None) -> Dict[str, np.ndarray]:
+    """A graph's inputs for float32 ``positions``: the context subjects where the graph takes them (``context``
+    not None), the neighbour lists (and offsets, ``wants_offsets``) of a model with a radius, computed from
+    ``last`` (each subject's last position, default ``positions[:, -1]``). The one feed builder of the runtime
+    and of the exporter's checks."""
+    feed = {INPUT_NAME: positions}
+    if context is not None:
+        feed[CONTEXT_NAME] = context
+    if radius > 0:
+        last = positions[:, -1] if last is None else last
+        lists = neighbour_lists(last, radius, max_neighbours, frame_index)
+        feed[NEIGHBOURS_NAME] = lists
+        if wants_offsets:
+            feed[OFFSETS_NAME] = neighbour_offsets(last, lists)
+    return feed
 
 
 def _spatial_order(last: np.ndarray, radius: float, frame_index: Optional[np.ndarray]) -> np.ndarray:
