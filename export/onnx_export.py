@@ -7,13 +7,12 @@ its torch method. A model change is one edit in model.py and the matching edit h
 
 Where a graph block does more or less than the method of the same name, and why:
 
-| graph block | torch | difference |
-|---|---|---|
-| `to_frame` | `Pishgu.to_frame` | returns the linear map into the frame (`FrameView.pre`) instead of applying it: its consumers fold it |
-| `encode` | `Pishgu.features` + `encode` | the GIN's last activation only; its reshape to (n, T_in, 2) is folded into `first_conv` |
-| `first_conv` | `step_displacements` + `first_conv` | the step displacements are a fixed product folded into the patch product |
-| `cbam` (last) | `CBAM` | returns (gated, gate): the last spatial gate scales the head's outputs, not the 256 channels |
-| `head` | `head` + `kinematic_base` + `cumsum` + `from_frame` | one block: the cumulative sum, the kinematic base and the way back to world axes are fixed products |
+- `to_frame` returns the linear map into the frame (`FrameView.pre`) instead of applying it: its consumers fold it.
+- `encode` (torch: `features` + `encode`) ends at the GIN's last activation; the reshape to (n, T_in, 2) and the
+  step displacements (`step_displacements`) fold into `first_conv`'s patch product.
+- the last `cbam` returns (gated, gate): the last spatial gate scales the head's outputs, not the 256 channels.
+- `head` (torch: `head` + `kinematic_base` + `cumsum` + `from_frame`) is one block: the cumulative sum, the
+  kinematic base and the way back to world axes are fixed products.
 
 Channels-last like the module; on top of it, what the graph folds: every consumer of the frame
 change is linear, so it folds into their weights; the steps and the GIN's activation share the first

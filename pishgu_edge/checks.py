@@ -23,14 +23,19 @@ COORD_LIMIT = 1e9
 # stream restarts a single track whose detections imply more (an id switch, a glitch).
 MAX_SPEED = {("pedestrians", "m"): 15.0, ("vehicles", "m"): 100.0}
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Default bound on the subjects of one call: above the densest plausible frame (140,000 pedestrians over
+# 300 m x 300 m, ~230 MB peak RSS, a few seconds), below what exhausts a small machine (1M: 4.6 GB, 19 s).
+MAX_SUBJECTS = 200_000
 
 
 class FrameChecks:
     """A model's input contract for frames of windows (n, t_in, 2), with its speed bound ``max_speed``
     (units per second; None: the bound for the model's kind of subject, ``inf``: off)."""
 
-    def __init__(self, spec: ModelSpec, max_speed: Optional[float] = None) -> None:
-        self.spec = spec
+    def __init__(self, spec: ModelSpec, max_speed: Optional[float] = None, max_subjects: int = MAX_SUBJECTS) -> None:
+        if isinstance(max_subjects, bool) or not isinstance(max_subjects, int) or max_subjects < 1:
+            raise ModelError(f"max_subjects must be a positive integer, got {max_subjects!r}")
+        self.spec, self.max_subjects = spec, max_subjects
         domain = DOMAINS.get(spec.domain)
         kind = domain.subjects if domain is not None else "unknown"
         self.max_speed = MAX_SPEED.get((kind, spec.units), float("inf")) if max_speed is None else max_speed
@@ -139,6 +144,12 @@ class FrameChecks:
             raise InputError(f"{names}{more} {'holds' if len(bad) == 1 else 'hold'} NaN/inf (or values beyond float32)")
         raise InputError(f"{what} holds NaN/inf (or values beyond float32) for subject(s) at index "
                          f"{bad[:10].tolist()}{more}")
+
+    def count(self, n: int) -> None:
+        """InputError when one call holds more than max_subjects subjects (all frames of a call together)."""
+        if n > self.max_subjects:
+            raise InputError(f"{n} subjects in one call exceed this predictor's limit of {self.max_subjects} "
+                             "(Predictor(max_subjects=...))")
 
     def speed(self, frame: np.ndarray, ids: Optional[Sequence[Hashable]] = None) -> None:
         """InputError when the frame's median speed (a true median: the mean of the middle two for even n)

@@ -6,15 +6,12 @@ import onnxruntime as ort
 
 from . import registry
 from .card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
-from .checks import FrameChecks
-from .errors import InputError, ModelError, PishguError, show
+from .checks import MAX_SUBJECTS, FrameChecks
+from .errors import ModelError, PishguError, show
 from .neighbours import neighbour_lists, neighbour_offsets
 from .parallel import Threads
 from .tracks import TrackStream
 
-# Default bound on the subjects of one call: above the densest plausible frame (140,000 pedestrians over
-# 300 m x 300 m, ~1 GB peak RSS, a few seconds), below what exhausts a small machine (1M: 4.6 GB, 19 s).
-MAX_SUBJECTS = 200_000
 # A model with a radius runs frames larger than this in blocks of as many subjects (plus their neighbours), so
 # that peak memory does not grow with the frame (40,000 co-located subjects: 303 -> ~200 MB); smaller frames,
 # every frame of the measured tables, run in one call.
@@ -130,9 +127,6 @@ class Predictor:
                  providers: Optional[Sequence[str]] = None, max_subjects: int = MAX_SUBJECTS):
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ModelError(f"threads must be a positive integer, got {threads!r}")
-        if isinstance(max_subjects, bool) or not isinstance(max_subjects, int) or max_subjects < 1:
-            raise ModelError(f"max_subjects must be a positive integer, got {max_subjects!r}")
-        self.max_subjects = max_subjects
         path = registry.resolve(model)
         self.path, self.threads = path, threads
         where = f"model file {str(path)!r}"
@@ -154,8 +148,8 @@ class Predictor:
         self._threads = Threads([self._session] + more, self._takes_context) if splits else None
         del data
         self._no_context = np.zeros((0, self.spec.t_in, 2), np.float32)
-        self._checks = FrameChecks(self.spec, max_speed)
-        self.max_speed = self._checks.max_speed
+        self._checks = FrameChecks(self.spec, max_speed, max_subjects)
+        self.max_speed, self.max_subjects = self._checks.max_speed, self._checks.max_subjects
 
     @property
     def session(self) -> ort.InferenceSession:
@@ -175,13 +169,8 @@ class Predictor:
         All subjects of one call form one frame (one graph): neighbours influence each other.
         """
         frame, ids = self._checks.frame(positions)
-        self._check_count(len(frame))
+        self._checks.count(len(frame))
         return _by_id(self._infer(frame), ids)
-
-    def _check_count(self, n: int) -> None:
-        if n > self.max_subjects:
-            raise InputError(f"{n} subjects in one call exceed this predictor's limit of {self.max_subjects} "
-                             "(Predictor(max_subjects=...))")
 
     def predict_frames(self, frames: Sequence[Union[np.ndarray, Mapping[Hashable, Any]]],
                        errors: str = "raise") -> List[Any]:
@@ -195,7 +184,7 @@ class Predictor:
         """
         checked = self._checks.frames(frames, errors)
         good = [c for c in checked if not isinstance(c, PishguError)]
-        self._check_count(sum(len(frame) for frame, _ in good))
+        self._checks.count(sum(len(frame) for frame, _ in good))
         try:
             futures = self._infer_all([frame for frame, _ in good]) if good else []
         except ModelError:

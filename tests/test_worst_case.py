@@ -93,7 +93,7 @@ def test_a_dense_crowd_costs_linear_memory():
 
 # ---- 2. frame-size guard ---------------------------------------------------------------------------------
 def test_max_subjects_bounds_every_call():
-    from pishgu_edge.predictor import MAX_SUBJECTS
+    from pishgu_edge.checks import MAX_SUBJECTS
 
     assert Predictor("eth").max_subjects == MAX_SUBJECTS == 200_000
     p = Predictor("eth", max_subjects=10)
@@ -110,7 +110,7 @@ def test_max_subjects_bounds_every_call():
 
 def test_the_service_uses_a_smaller_bound():
     serve = pytest.importorskip("pishgu_edge.serve")
-    from pishgu_edge.predictor import MAX_SUBJECTS
+    from pishgu_edge.checks import MAX_SUBJECTS
 
     assert serve.MAX_SUBJECTS < MAX_SUBJECTS
     assert "max_subjects=MAX_SUBJECTS" in open(serve.__file__).read()
