@@ -321,3 +321,16 @@ def test_bad_baseline_or_noise_is_a_usage_error(argv, match, capsys):
     with pytest.raises(SystemExit):
         _parser().parse_args(["eval", "--data", "x.txt", *argv])
     assert match in capsys.readouterr().err
+
+
+def test_the_documented_noisy_us101_row_reproduces(shared, tmp_path):
+    """docs/results.md, "Behind a tracker": us101 on the US-101 test scenarios at sigma 0.1 m against the best
+    baseline (cv8), by the command the page shows."""
+    out = tmp_path / "r.json"
+    csv_p = shared / "data" / "ngsim_us101_commonroad" / "us101_scenarios.csv"
+    assert _main(["eval", "--model", "us101", "--baseline", "best", "--noise", "0.1", "--data", str(csv_p),
+                  "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["best_baseline"] == "cv8" and res["samples"] == 1208
+    assert (round(res["ade"], 3), round(res["fde"], 3)) == (2.131, 3.953)
+    assert (round(res["baseline"]["ade"], 3), round(res["baseline"]["fde"], 3)) == (1.077, 2.288)
