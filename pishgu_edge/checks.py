@@ -96,7 +96,7 @@ class FrameChecks:
             except Exception as e:  # ragged nested lists and the like
                 raise InputError(f"{what} cannot be read as an array ({e}); expected {expected} numbers") from None
         if array.dtype.kind not in "iuf":
-            raise InputError(f"{what} has dtype {array.dtype}; expected real numbers (float32 ideally)")
+            raise InputError(f"{what} must be real numbers (int or float), got dtype {array.dtype} (float32 is best)")
         if single:
             array = array[None]
         if array.ndim != 3 or array.shape[1:] != (t_in, 2):
@@ -307,6 +307,8 @@ def check_ids(ids: Any) -> List[Hashable]:
 def check_xy(xy: Any, ids: Sequence[Hashable]) -> np.ndarray:
     """One update's positions as a float64 (n, 2) copy: finite and within COORD_LIMIT."""
     n = len(ids)
+    if type(xy) is not np.ndarray and holds_bool(xy):  # numpy would turn a True among floats into 1.0
+        raise InputError("positions must be real numbers (int or float), got a bool")
     try:
         arr = np.asarray(xy)
     except Exception as exc:  # ragged lists, hostile __array__ ...
@@ -338,6 +340,8 @@ def detections_to_arrays(detections: Any) -> Tuple[List[Hashable], Any]:
     values = list(detections.values())
     if not values:
         return ids, np.zeros((0, 2))
+    if holds_bool(values):  # numpy would turn a True among floats into 1.0
+        raise InputError("positions must be real numbers (int or float), got a bool")
     try:
         arr = np.asarray(values)
     except Exception:  # ragged or unreadable values: located below

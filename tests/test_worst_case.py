@@ -273,3 +273,14 @@ def test_a_large_frame_runs_in_row_blocks_with_the_same_result(model, monkeypatc
     np.testing.assert_allclose(p.predict(x), whole, rtol=0, atol=2e-6)
     for got, want in zip(p.predict_frames(frames), whole_frames):
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("detection", [(True, 0.5), (0.5, np.bool_(False))])
+def test_streams_refuse_bools_mixed_into_detections_like_predict(detection):
+    stream = Predictor("eth").stream()
+    with pytest.raises(InputError, match="real numbers .int or float., got a bool"):
+        stream.update(0.0, {1: detection})
+    with pytest.raises(InputError, match="real numbers .int or float., got a bool"):
+        stream.update_arrays(0.0, [1], [list(detection)])
+    with pytest.raises(InputError, match="real numbers .int or float., got a bool"):
+        Predictor("eth").predict([[list(detection)] * 8])
