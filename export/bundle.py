@@ -41,11 +41,32 @@ def lodo_metrics(path: Path) -> dict:
     """The leave-one-data-set-out summary of `experiments/lodo_eval.py --json` for a card: per held-out set the
     mean ADE / FDE over seeds and constant velocity's."""
     res = json.loads(Path(path).read_text())
+    if "sigmas" in res:  # experiments/robust_lodo.py table --json: per noise level, against the best baseline
+        return _robust_lodo_metrics(res)
     sets = {held: {"ade": float(np.mean([r["ade"] for r in v["runs"]])),
                    "fde": float(np.mean([r["fde"] for r in v["runs"]])),
                    "seeds": [r["seed"] for r in v["runs"]], "cv": v["cv"]} for held, v in res["sets"].items()}
     return {"sets": sets, "recipe": res["prefix"].strip("-"), "shrink": res["shrink"],
             "measured_with": "experiments/lodo_eval.py: exported ONNX files through Predictor, one call per scene"}
+
+
+def _robust_lodo_metrics(res: dict) -> dict:
+    """Per held-out set and noise sigma: the mean ADE / FDE over seeds, the best baseline's name and figures, and
+    last-step CV's."""
+    sets = {}
+    for held, entry in res["sets"].items():
+        sets[held] = {"samples": entry["samples"], "sigma": {}}
+        for sigma, cell in entry["sigma"].items():
+            best = cell["baselines"][cell["best"]]
+            sets[held]["sigma"][sigma] = {
+                "ade": float(np.mean([r["ade"] for r in cell["runs"]])),
+                "fde": float(np.mean([r["fde"] for r in cell["runs"]])),
+                "seeds": [r["seed"] for r in cell["runs"]],
+                "best_baseline": {"name": cell["best"], "ade": best["ade"], "fde": best["fde"]},
+                "cv": cell["baselines"]["cv1"]}
+    return {"sets": sets, "recipe": res["prefix"].strip("-"), "sigmas": res["sigmas"], "noise_seed": 0,
+            "measured_with": "experiments/robust_lodo.py table: exported ONNX files through Predictor, one call per "
+                             "scene, seeded Gaussian noise of sigma on the observed positions"}
 
 
 def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optional[Path] = None,
@@ -87,7 +108,8 @@ def add_cli(sub) -> None:
     parser.add_argument("source", type=Path, help="an exported .onnx file (a run folder's <name>.onnx)")
     parser.add_argument("name", help="the bundled name (file stem and card name)")
     parser.add_argument("--models-dir", type=Path, default=MODELS_DIR)
-    parser.add_argument("--lodo", type=Path, help="experiments/lodo_eval.py --json output: the card's held-out record")
+    parser.add_argument("--lodo", type=Path, help="experiments/lodo_eval.py or robust_lodo.py table --json output: the "
+                        "card's held-out record")
     parser.add_argument("--checkpoint", type=Path, help="the weights to rebuild from (default: best.pt beside SOURCE; "
                         "export/weights/NAME.pt for the bundled own models)")
     parser.set_defaults(func=lambda args: print(bundle(args.source, args.name, args.models_dir, args.lodo,

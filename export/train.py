@@ -551,9 +551,8 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else DEFAULT_RUNS / f"{name}_s{o.seed}"
     out = Path(args.out) if args.out else run_dir / f"{name}.onnx"
     dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes)
-    print(f"{name}: train {sets['train'].n_samples} samples / {sets['train'].n_scenes} scenes, "
-          f"val {sets['val'].n_samples} / {sets['val'].n_scenes}, test {sets['test'].n_samples} / "
-          f"{sets['test'].n_scenes}", file=sys.stderr)
+    print(f"{name}: " + ", ".join(f"{part} {w.n_samples} samples / {w.n_scenes} scenes" for part, w in sets.items()),
+          file=sys.stderr)
     res = fit(o, sets["train"], sets["val"], dom, run_dir, resume=args.resume,
               progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))
     command = command_of(args)
