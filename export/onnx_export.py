@@ -415,8 +415,9 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
     cumsum = np.zeros((n_out, n_out))
     for i in range(n_out):
         cumsum[i, i % 2::2][i // 2:] = 1.0
+    cv_base = c.cv_residual and not c.kinematic_choice  # a kinematic choice brings its own base (kinematic_base)
     ramp = np.zeros((2 * t, n_out))  # flat (network frame) @ ramp: constant velocity over velocity_steps
-    if c.cv_residual and not c.kinematic_choice:
+    if cv_base:
         for k in range(c.t_out):
             ramp[:, 2 * k: 2 * k + 2] = (k + 1) * velocity_map(t, c.velocity_steps)
     if c.output_activation:  # gate the 256 inputs, so that the bias and the activation fuse into the product
@@ -433,9 +434,9 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
         return future if base is None else g.op("Add", future, base)
     if c.output_activation:
         offsets = g.op("MatMul", steps, g.const(cumsum, "cumsum"))
-        if c.cv_residual:
+        if cv_base:
             offsets = g.op("Add", offsets, g.op("MatMul", src, g.const(pre @ ramp, "cv")))
-    elif c.cv_residual:
+    elif cv_base:
         offsets = g.op("Add", offsets, g.gemm(src, pre @ ramp, b_off, name="cv"))
     else:
         offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))

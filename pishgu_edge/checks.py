@@ -5,6 +5,7 @@
 not checked again further down.
 """
 import collections.abc
+import itertools
 import math
 import numbers
 from typing import Any, Dict, Hashable, List, Mapping, Optional, Sequence, Tuple
@@ -186,14 +187,25 @@ def beyond(array: np.ndarray, what: str) -> None:
                          f"within +-{COORD_LIMIT:g}")
 
 
+_BOOLS = frozenset((bool, np.bool_))
+
+
 def holds_bool(value: Any) -> bool:
-    """Whether a (nested) list or tuple holds a Python or numpy bool anywhere."""
-    if isinstance(value, (bool, np.bool_)):
-        return True
-    if isinstance(value, np.ndarray):
-        return value.dtype.kind == "b"
-    if isinstance(value, (list, tuple)):
-        return any(holds_bool(v) for v in value)
+    """Whether a (nested) list or tuple holds a Python or numpy bool anywhere (or a bool array).
+
+    One level of nesting at a time, the element types collected by C-level `map`, so that a stream update's
+    hundreds of (x, y) pairs cost a few microseconds, not a Python call per number."""
+    level = [value]
+    while level:
+        types = set(map(type, level))
+        if types & _BOOLS:
+            return True
+        if np.ndarray in types and any(type(v) is np.ndarray and v.dtype.kind == "b" for v in level):
+            return True
+        nested = {t for t in types if issubclass(t, (list, tuple))}  # a handful of types, not the elements
+        if not nested:
+            return False
+        level = list(itertools.chain.from_iterable(v for v in level if type(v) in nested))
     return False
 
 

@@ -13,11 +13,10 @@ import numpy as np
 
 from .domains import Domain, get_domain
 from .errors import InputError, ModelError
-from .metrics import add_noise, ade, baseline_names, baseline_predict, constant_velocity, fde, parse_baseline, rmse_at
+from .metrics import add_noise, ade, baseline_names, baseline_predict, constant_velocity, fde, rmse_at
 from .windows import Windows
 
-__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "baseline_predict_fn", "noisy_windows",
-           "score_baselines"]
+__all__ = ["predict_windows", "score", "evaluate", "cv_predict_fn", "noisy_windows", "score_baselines"]
 
 PredictFn = Callable[[np.ndarray], Any]
 
@@ -76,13 +75,6 @@ def evaluate(predict_fn: PredictFn, windows: Windows, domain: Optional[Union[Dom
 def cv_predict_fn(t_out: int) -> PredictFn:
     """The constant-velocity baseline as a predict_fn."""
     return lambda obs: constant_velocity(obs, t_out)
-
-
-def baseline_predict_fn(name: str, t_out: int) -> PredictFn:
-    """A kinematic baseline (``cv``, ``cv<k>``, ``ca<k>``; :func:`pishgu_edge.metrics.baseline_predict`) as a
-    predict_fn."""
-    parse_baseline(name)  # an unknown name fails here, not at the first scene
-    return lambda obs: baseline_predict(name, obs, t_out)
 
 
 def noisy_windows(windows: Windows, sigma: float, seed: int = 0) -> Windows:

@@ -228,9 +228,9 @@ class Predictor:
             last_sum = np.add.reduce(positions[:, -1], axis=0, dtype=np.float64)
             origin = (last_sum / len(positions)).astype(positions.dtype)
         shifted = (positions if origin is None else positions - origin).astype(np.float32, copy=False)
-        # neighbours from the caller's own precision (unshifted positions)
+        last = positions[:, -1] if spec.neighbour_radius > 0 else None  # lists from the caller's own precision
         feed = graph_feed(shifted, spec.neighbour_radius, spec.max_neighbours, self._wants_offsets,
-                          self._no_context if self._takes_context else None, frame_index, positions[:, -1])
+                          self._no_context if self._takes_context else None, frame_index, last)
         return feed, origin
 
     def _infer(self, positions: np.ndarray, frame_index: Optional[np.ndarray] = None,

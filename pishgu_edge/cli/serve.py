@@ -19,7 +19,7 @@ import time
 from typing import MutableMapping
 
 from ..errors import PishguError
-from .args import add_threads, positive_int
+from .args import add_threads, positive_float, positive_int
 
 
 def non_negative_float(text: str) -> float:
@@ -49,13 +49,6 @@ def local_ray_environment(env: MutableMapping[str, str]) -> None:
         env["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
     env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     env.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-
-
-def positive_float(text: str) -> float:
-    value = non_negative_float(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
 
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
