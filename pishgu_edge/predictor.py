@@ -44,12 +44,21 @@ class _CheckedSession:
 
     def __init__(self, session: ort.InferenceSession, where: str) -> None:
         self._session, self._where = session, where
+        # onnxruntime's Python `run` re-checks the feed's names and the graph-capture options on every call, a
+        # few us (as much as our whole input screen at one subject). Our feeds are built from the signature
+        # checked at load, so a CPU session calls the binding underneath directly; where that is missing, or
+        # another provider could fall back to CPU inside `run`, the public call.
+        binding = getattr(session, "_sess", None)
+        cpu_only = session.get_providers() == ["CPUExecutionProvider"]
+        self._binding_run = binding.run if binding is not None and cpu_only else None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._session, name)
 
     def run(self, output_names: Any, feed: Mapping[str, np.ndarray]) -> Any:
         try:
+            if self._binding_run is not None:
+                return self._binding_run(output_names, feed, None)
             return self._session.run(output_names, feed)
         except PishguError:
             raise
