@@ -129,7 +129,8 @@ class FrameChecks:
         if largest > 1e18:  # the travel could overflow: the exact check, which stays quiet about it
             self.speed(frame, ids)
             return
-        travel = float(np.maximum.reduce(np.abs(frame[:, -1] - frame[:, 0]), axis=None))
+        travel = np.subtract(frame[:, -1], frame[:, 0])
+        travel = float(np.maximum.reduce(np.abs(travel, out=travel), axis=None))
         if 2.0 * travel * travel > self.max_travel_sq:
             self.speed(frame, ids)
 
@@ -227,9 +228,9 @@ PADS = ("velocity", "repeat")
 
 def check_stream_options(predict_fn: Any, t_in: Any, t_out: Any, fps: Any, max_gap: Any, timeout: Any,
                          min_history: Any, pad: Any, max_tracks: Any, max_speed: Any,
-                         retime: Any) -> Tuple[float, float, float, int, Optional[float]]:
-    """`TrackStream`'s options checked; (fps, max_gap, timeout, min_history, max_speed) with their defaults
-    filled in (max_gap 3 / fps, timeout max_gap, min_history t_in)."""
+                         retime: Any, fit_span: Any) -> Tuple[float, float, float, int, Optional[float], float]:
+    """`TrackStream`'s options checked; (fps, max_gap, timeout, min_history, max_speed, fit_span) with their
+    defaults filled in (max_gap 3 / fps, timeout max_gap, min_history t_in, fit_span 1 / fps)."""
     if not callable(predict_fn):
         raise InputError("predict_fn must be callable (windows (n, t_in, 2) -> (n, t_out, 2)), got %s"
                          % type(predict_fn).__name__)
@@ -260,7 +261,11 @@ def check_stream_options(predict_fn: Any, t_in: Any, t_out: Any, fps: Any, max_g
         max_speed = float(max_speed)
     if not isinstance(retime, (bool, np.bool_)):
         raise InputError("retime must be True or False, got %s" % show(retime))
-    return fps, max_gap, timeout, min_history, max_speed
+    fit_span = 1.0 / fps if fit_span is None else check_number(fit_span, "fit_span")
+    if not 0 <= fit_span * fps <= 2.0 + 1e-9:  # wider would mix in a third grid sample and lose stream = batch
+        raise InputError("fit_span must be between 0 and 2 / fps = %g s (two model steps), got %r"
+                         % (2.0 / fps, fit_span))
+    return fps, max_gap, timeout, min_history, max_speed, fit_span
 
 
 def check_number(value: Any, what: str) -> float:

@@ -5,16 +5,17 @@ from typing import Any, Dict, Hashable, List, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["TrackSlots", "NO_SAMPLE"]
+__all__ = ["TrackSlots", "NO_SAMPLE", "KEPT_DETECTIONS"]
 
 NO_SAMPLE = -(2 ** 62)  # last_k of a track without samples (and of a free slot)
+KEPT_DETECTIONS = 16  # recent detections a track keeps for the history fit (one model step of a 30 FPS camera: 13)
 
 
 class TrackSlots:
     """A stream's per-track state, one row per slot; a free slot holds each field's fill. Tracks map to slots
     through ``ids``; slots are handed out low first and grow by doubling, never beyond ``max_tracks``."""
 
-    def __init__(self, t_in: int, t_out: int, retime: bool, max_tracks: int) -> None:
+    def __init__(self, t_in: int, t_out: int, retime: bool, max_tracks: int, fit: bool = False) -> None:
         # field: (shape of one row, dtype, fill of a free slot)
         self.fields: Dict[str, Tuple[Tuple[int, ...], Any, Any]] = {
             "last_u": ((), np.float64, np.inf),  # grid units of the last detection
@@ -28,6 +29,10 @@ class TrackSlots:
         if retime:  # each slot's last prediction: grid index, serial, observed, window end + path
             self.fields.update({"pred_k": ((), np.int64, NO_SAMPLE), "pred_serial": ((), np.int64, -1),
                                 "pred_obs": ((), np.int64, 0), "pred_path": ((t_out + 1, 2), np.float64, 0.0)})
+        if fit:  # the newest KEPT_DETECTIONS detections, a ring written at det_next % KEPT_DETECTIONS
+            self.fields.update({"det_u": ((KEPT_DETECTIONS,), np.float64, -np.inf),
+                                "det_p": ((KEPT_DETECTIONS, 2), np.float64, 0.0),
+                                "det_next": ((), np.int64, 0)})
         self.max_tracks = max_tracks
         self.ids: Dict[Hashable, int] = {}  # track id -> slot
         self.slot_id: List[Any] = []

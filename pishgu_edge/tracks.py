@@ -18,8 +18,9 @@ import numpy as np
 
 from .checks import check_ids, check_number, check_stream_options, check_xy, detections_to_arrays
 from .errors import InputError, ModelError, show
+from .history_fit import fit_correction
 from .stream_result import StreamResult
-from .track_state import NO_SAMPLE, TrackSlots
+from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots
 
 __all__ = ["TrackStream", "StreamResult"]
 
@@ -52,6 +53,9 @@ class TrackStream:
         retime: return every track's last prediction re-timed to each update's timestamp and
             coast occluded tracks, never past the prediction's horizon (see "Fresh results at the
             camera's rate" in docs/streaming.md).
+        fit_span: seconds, 0..2 / fps (default 1 / fps): each sample is the least-squares line through
+            the detections of the last ``fit_span`` (a fast camera's jitter averaged); 0: interpolation
+            between the two around the grid point ("Resampling" in docs/streaming.md).
 
     Timestamps are seconds (any float clock: video time, ``time.monotonic()``, epoch).
     docs/streaming.md gives the full semantics.
@@ -61,9 +65,13 @@ class TrackStream:
                  max_gap: Optional[float] = None, timeout: Optional[float] = None,
                  min_history: Optional[int] = None, pad: str = "velocity",
                  max_tracks: int = 10000, origin: Optional[float] = None,
-                 max_speed: Optional[float] = None, retime: bool = False) -> None:
-        fps, max_gap, timeout, min_history, max_speed = check_stream_options(
-            predict_fn, t_in, t_out, fps, max_gap, timeout, min_history, pad, max_tracks, max_speed, retime)
+                 max_speed: Optional[float] = None, retime: bool = False,
+                 fit_span: Optional[float] = None) -> None:
+        fps, max_gap, timeout, min_history, max_speed, fit_span = check_stream_options(
+            predict_fn, t_in, t_out, fps, max_gap, timeout, min_history, pad, max_tracks, max_speed, retime,
+            fit_span)
+        self.fit_span = fit_span
+        self._fit_u = fit_span * fps  # the fit's window in grid steps (0: interpolation only)
         self.max_speed = None if max_speed is None or max_speed == math.inf else max_speed
         self.retime = bool(retime)
         # the gate compares distances per grid step with this
@@ -82,7 +90,7 @@ class TrackStream:
     def _reset(self) -> None:
         self._origin: Optional[float] = self._origin_option
         self._last_t: Optional[float] = None
-        self._state = TrackSlots(self.t_in, self.t_out, self.retime, self.max_tracks)
+        self._state = TrackSlots(self.t_in, self.t_out, self.retime, self.max_tracks, fit=self._fit_u > 0)
         self._next_serial = 0
         self._speed_restarts = 0
         self._cache: Optional[Tuple[int, np.ndarray, StreamResult]] = None
@@ -194,6 +202,9 @@ class TrackStream:
         seg = np.sqrt(np.square(P - lp).sum(1)) / denom  # distance per grid step along the segment
         bad = (nc >= 2) & (seg > self._max_step)
         first = lp + ((K - nc + 1 - lu) / denom)[:, None] * (P - lp)  # the first new sample
+        if self._fit_u > 0:  # as _ingest will fit it (one grid point crossed; across a gap: interpolated)
+            one = np.flatnonzero(nc == 1)
+            first[one] += self._fit_correction(C[one], K, lu[one], lp[one], u, P[one])
         prev_k = K - nc
         has_prev = (self._state.hlen[C] > 0) & (self._state.last_k[C] == prev_k)
         link = np.sqrt(np.square(first - self._state.hist[C, prev_k % self.t_in]).sum(1))
@@ -239,6 +250,8 @@ class TrackStream:
             else:
                 self._state.last_k[F] = NO_SAMPLE
                 self._state.hlen[F] = 0
+            if self._fit_u > 0:  # a restarted history fits nothing from before
+                self._state.det_u[F] = -np.inf
             keep = ~fresh
             C, luc, pc = S[keep], lu[keep], P[keep]
         if C.size:
@@ -250,21 +263,38 @@ class TrackStream:
                 denom[denom <= 0] = 1.0  # only where ncross == 0 (unused)
                 if top == 1 and int(ncross.min()) == 1:  # the common case: one grid point each
                     w = ((K - luc) / denom)[:, None]
-                    self._state.hist[C, K % t_in] = (1.0 - w) * lpc + w * pc
+                    sample = (1.0 - w) * lpc + w * pc
+                    if self._fit_u > 0:
+                        sample += self._fit_correction(C, K, luc, lpc, u, pc)
+                    self._state.hist[C, K % t_in] = sample
                     self._state.hlen[C] = np.minimum(t_in, self._state.hlen[C] + 1)
                     self._state.last_k[C] = K
                 else:
                     for j in range(min(t_in, top)):
                         m = ncross > j
                         w = ((K - j - luc[m]) / denom[m])[:, None]
-                        self._state.hist[C[m], (K - j) % t_in] = (1.0 - w) * lpc[m] + w * pc[m]
+                        sample = (1.0 - w) * lpc[m] + w * pc[m]
+                        if self._fit_u > 0 and j == 0:  # across a gap: interpolation (so the gate's segment holds)
+                            one = np.flatnonzero(ncross[m] == 1)
+                            rows = np.flatnonzero(m)[one]
+                            sample[one] += self._fit_correction(C[rows], K, luc[rows], lpc[rows], u, pc[rows])
+                        self._state.hist[C[m], (K - j) % t_in] = sample
                     has = ncross > 0
                     H = C[has]
                     self._state.hlen[H] = np.minimum(t_in, self._state.hlen[H] + ncross[has])
                     self._state.last_k[H] = K
         self._state.last_u[S] = u
         self._state.last_p[S] = P
+        if self._fit_u > 0:
+            at = self._state.det_next[S] % KEPT_DETECTIONS
+            self._state.det_u[S, at] = u
+            self._state.det_p[S, at] = P
+            self._state.det_next[S] += 1
         return jumped, repeated, measured
+
+    def _fit_correction(self, C: np.ndarray, K: int, luc: np.ndarray, lpc: np.ndarray, u: float,
+                        pc: np.ndarray) -> np.ndarray:
+        return fit_correction(self._state.det_u[C], self._state.det_p[C], K, luc, lpc, u, pc, self._fit_u, _SNAP)
 
     def _predict(self, K: int) -> StreamResult:
         cap = self._state.cap

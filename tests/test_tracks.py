@@ -154,7 +154,7 @@ def test_matches_exact_oracle_on_random_tracks(seed, max_gap, timeout, min_histo
     histories, ready sets and predictions equal an exact restatement of the semantics."""
     rng = np.random.default_rng(seed)
     oracle = Oracle(Fraction(str(max_gap)) * Fraction(5, 2), Fraction(str(timeout)) * Fraction(5, 2), min_history)
-    stream = make(max_gap=max_gap, timeout=timeout, min_history=min_history, origin=0.0)
+    stream = make(max_gap=max_gap, timeout=timeout, min_history=min_history, origin=0.0, fit_span=0.0)
     f = 0
     for _ in range(60):
         f += int(rng.choice([1, 1, 2, 5, 12, 13, 30]))
@@ -181,6 +181,82 @@ def test_matches_exact_oracle_on_random_tracks(seed, max_gap, timeout, min_histo
             expect = stand_in(np.array(windows, dtype=np.float32))
             for row, tid in enumerate(ready):
                 np.testing.assert_allclose(res[tid], expect[row], rtol=1e-5, atol=1e-4)
+
+
+class FitOracle(Oracle):
+    """The same, with the default history fit: a sample whose grid point is the only one between the
+    detections around it is the least-squares line through those two and every detection of the model step
+    before it, evaluated at the grid point; across a gap (more grid points between them) the interpolation."""
+
+    @staticmethod
+    def samples(d):
+        out = []
+        for k in range(math.ceil(d[0][0]), math.floor(d[-1][0]) + 1):
+            for i, (ua, pa) in enumerate(d):
+                if ua == k and i == 0:  # a track starting on the grid
+                    out.append(pa)
+                    break
+                if ua < k <= d[i + 1][0] if i + 1 < len(d) else False:
+                    ub, pb = d[i + 1]
+                    if math.floor(ub) - math.floor(ua) == 1:
+                        fit = [(u, p) for u, p in d[: i + 2] if u > k - 1 or u == ua]
+                        t = np.array([float(u - k) for u, _ in fit])
+                        p = np.array([p for _, p in fit])
+                        out.append(p[0] if len(fit) == 1 else np.polyfit(t, p, 1)[1])
+                    else:
+                        w = float((k - ua) / (ub - ua))
+                        out.append((1 - w) * pa + w * pb)
+                    break
+        return k if out else None, np.array(out[-T_IN:]).reshape(-1, 2)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2 ** 32 - 1), max_gap=st.sampled_from([0.4, 1.0, 1.2]))
+def test_history_fit_matches_least_squares_oracle(seed, max_gap):
+    """Tracks through a 30 FPS camera with dropped frames and restarts: every history sample is the documented
+    least-squares fit (a restatement with np.polyfit on exact frame times)."""
+    rng = np.random.default_rng(seed)
+    oracle = FitOracle(Fraction(str(max_gap)) * Fraction(5, 2), Fraction(str(max_gap)) * Fraction(5, 2), 1)
+    stream = make(max_gap=max_gap, min_history=1, origin=0.0)
+    f, fitted = 0, 0
+    for _ in range(120):
+        f += int(rng.choice([1, 1, 1, 1, 2, 3, 13, 30]))
+        dets = {tid: tuple(rng.normal(size=2) * 10) for tid in range(4) if rng.random() < 0.8}
+        stream.update(f / 30, dets)
+        _, tracks = oracle.update(f, dets)
+        assert sorted(stream.track_ids) == sorted(tracks)
+        for tid, (_, hist) in tracks.items():
+            np.testing.assert_allclose(stream.history(tid)[1], hist, rtol=1e-9, atol=1e-9)
+            fitted += len(hist)
+    assert fitted > 0
+
+
+def test_history_fit_averages_camera_jitter_and_keeps_grid_detections():
+    """White jitter of 10 cm on a 30 FPS camera: the fitted history is at most 0.75x as far from the truth
+    as the interpolated one (expected about 0.55x for 12 detections per step); fed on the grid, both give
+    the detections themselves, bit for bit."""
+    rng = np.random.default_rng(0)
+    truth = lambda t: np.array([1.3 * t, 0.4 * t + 0.05 * t * t])  # noqa: E731
+    errors = {}
+    for span in (0.0, 1 / FPS):
+        stream = make(origin=0.0, fit_span=span)
+        noise = np.random.default_rng(1)
+        for f in range(30 * 12):
+            stream.update(f / 30, {"a": tuple(truth(f / 30) + noise.normal(0, 0.1, 2))})
+        times, hist = stream.history("a")
+        errors[span] = np.linalg.norm(hist - np.stack([truth(t) for t in times]), axis=1).mean()
+    assert errors[1 / FPS] <= 0.75 * errors[0.0], errors
+    grid = rng.normal(size=(20, 2)) * 10
+    stream = make(origin=0.0)
+    for k, xy in enumerate(grid):
+        stream.update(k / FPS, {"a": tuple(xy)})
+    np.testing.assert_array_equal(stream.history("a")[1], grid[-T_IN:])
+
+
+def test_fit_span_is_checked():
+    for bad in (-0.1, 2.5 / FPS, math.nan, "1"):
+        with pytest.raises(InputError, match="fit_span"):
+            make(fit_span=bad)
 
 
 # ------------------------------------------------------------------ order of detections
