@@ -75,6 +75,9 @@ def test_strict_json_refuses_what_json_lets_through():
             parse_json(body)
         assert info.value.status == 400
     assert json.loads(to_json_bytes({"error": "\ud800"})) == {"error": "\ud800"}  # never fails to encode
+    answer = {"predictions": {"ped é": np.random.default_rng(0).normal(0, 1e3, (12, 2)).tolist()}, "time": 0.1,
+              "new_stream": False, "coasting": [], 7: 2 ** 70}  # a non-string key and a big int: the fallback
+    assert json.loads(to_json_bytes(answer)) == json.loads(json.dumps(answer))  # floats round-trip exactly
     assert frames_of({"frames": [[], {}]}, 8) == ([[], {}], True)
     with pytest.raises(RequestError, match="frame 1 must be"):
         frames_of({"frames": [[], 3]}, 8)
