@@ -24,26 +24,21 @@ import hashlib
 import json
 import math
 import numbers
-import threading
 import time
 import uuid
 import zlib
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
-
-import numpy as np
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 from .errors import PishguError
 from .predictor import Predictor
 from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text
+from .stream_group import update_together
 from .tracks import TrackStream
 
 DEFAULT_SHARDS = 2
 DEFAULT_MAX_CAMERAS = 4096  # per shard actor
 DEFAULT_MAX_TRACKS = 256  # per camera
 DEFAULT_IDLE_S = 60.0
-# A shard waits this long for the updates it predicts together; far beyond one request's work.
-_GATHER_TIMEOUT_S = 60.0
 # How long a replica keeps retrying a shard that is restarting before answering its cameras 503.
 _SHARD_RETRY_S = 10.0
 
@@ -86,66 +81,12 @@ def stream_answer(result: Any, new_stream: bool) -> Dict[str, Any]:
             "restarted": [str(i) for i in result.restarted], "new_stream": new_stream}
 
 
-class _Gather:
-    """One `predict_frames` for the updates of many streams: each update runs in its own thread; its
-    predict_fn parks the windows here and waits; when every update has either parked or finished without
-    predicting, the last one runs the model for all and wakes the others."""
-
-    def __init__(self, predictor: Predictor, count: int) -> None:
-        self._predictor = predictor
-        self._cond = threading.Condition()
-        self._pending = count
-        self._windows: Dict[int, np.ndarray] = {}
-        self._results: Dict[int, Any] = {}
-
-    def predict(self, index: int, windows: np.ndarray) -> np.ndarray:
-        with self._cond:
-            self._windows[index] = windows
-            self._arrive()
-            deadline = time.monotonic() + _GATHER_TIMEOUT_S
-            while index not in self._results:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(f"the shared prediction did not come within {_GATHER_TIMEOUT_S:g} s")
-                self._cond.wait(left)
-            out = self._results.pop(index)
-        if isinstance(out, BaseException):
-            raise out
-        return out
-
-    def finished(self) -> None:
-        with self._cond:
-            self._arrive()
-
-    def _arrive(self) -> None:
-        self._pending -= 1
-        if self._pending or not self._windows:
-            return
-        order = sorted(self._windows)
-        frames = [self._windows[k] for k in order]
-        try:
-            futures: List[Any] = self._predictor.predict_frames(frames)
-        except Exception:  # noqa: BLE001 - find the frame that fails; the others still get theirs
-            futures = []
-            for frame in frames:
-                try:
-                    futures.append(self._predictor.predict(frame))
-                except Exception as e:  # noqa: BLE001 - that camera's update answers it
-                    futures.append(e)
-        self._results.update(zip(order, futures))
-        self._windows.clear()
-        self._cond.notify_all()
-
-
 class _Camera:
-    __slots__ = ("stream", "ask", "seen")
+    __slots__ = ("stream", "seen")
 
     def __init__(self, stream_options: Mapping[str, Any], predictor: Predictor) -> None:
-        self.ask: Optional[Callable[[np.ndarray], np.ndarray]] = None
-        spec = predictor.spec
-        # predict_fn is fixed per stream: it forwards to this update's gather
-        self.stream = TrackStream(lambda windows: self.ask(windows), spec.t_in, spec.t_out, spec.fps,
-                                  **stream_options)
+        spec = predictor.spec  # the shard drives the updates (update_together); predict_fn serves a lone update
+        self.stream = TrackStream(predictor.predict, spec.t_in, spec.t_out, spec.fps, **stream_options)
         self.seen = 0.0
 
 
@@ -160,7 +101,6 @@ class CameraShard:
         self.max_cameras, self.idle_s = max_cameras, idle_s
         self._stream_options = {"max_tracks": max_tracks, "max_speed": self.predictor.max_speed}
         self._cameras: "collections.OrderedDict[str, _Camera]" = collections.OrderedDict()  # least recent first
-        self._pool = ThreadPoolExecutor(max_workers=MAX_CAMERAS, thread_name_prefix="camera")
         self.incarnation = uuid.uuid4().hex[:12]  # tells a restarted shard from the one before
 
     def stats(self) -> Dict[str, Any]:
@@ -191,27 +131,12 @@ class CameraShard:
             camera.seen = now
             self._cameras.move_to_end(camera_id)
             work.append((camera_id, camera, new, t, detections))
-        gather = _Gather(self.predictor, len(work))
-
-        def run(index: int, camera: _Camera, new: bool, t: float, detections: Mapping[str, Any]) -> Dict[str, Any]:
-            asked = [False]
-
-            def ask(windows: np.ndarray) -> np.ndarray:
-                asked[0] = True
-                return gather.predict(index, windows)
-
-            camera.ask = ask
-            try:
-                return stream_answer(camera.stream.update(t, detections), new)
-            except Exception as e:  # noqa: BLE001 - this camera's answer; the others go on
-                return {"error": error_text(e), "status": error_status(e), "new_stream": new}
-            finally:
-                if not asked[0]:
-                    gather.finished()
-
-        futures = [self._pool.submit(run, k, camera, new, t, d) for k, (_, camera, new, t, d) in enumerate(work)]
-        for (camera_id, *_), future in zip(work, futures):
-            answers[camera_id] = future.result()
+        results = update_together(self.predictor, [(camera.stream, t, d) for _, camera, _, t, d in work])
+        for (camera_id, _, new, _, _), result in zip(work, results):
+            if isinstance(result, Exception):  # this camera's answer; the others go on
+                answers[camera_id] = {"error": error_text(result), "status": error_status(result), "new_stream": new}
+            else:
+                answers[camera_id] = stream_answer(result, new)
         return answers
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any, Callable, Dict, Hashable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Generator, Hashable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -22,12 +22,31 @@ from .history_fit import fit_correction
 from .stream_result import StreamResult
 from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots
 
-__all__ = ["TrackStream", "StreamResult"]
+__all__ = ["TrackStream", "StreamResult", "run_update"]
 
 _SNAP = 1e-4  # grid steps: a detection this close to a grid point counts as on it
 _MAX_STEPS = float(2 ** 50)  # |timestamp - origin| * fps beyond this is refused
 
 PredictFn = Callable[[np.ndarray], Any]
+# An update in steps: yields the windows to predict, is sent the predictions, returns the StreamResult.
+UpdateSteps = Generator[np.ndarray, Any, StreamResult]
+
+
+def run_update(steps: UpdateSteps, predict_fn: PredictFn) -> StreamResult:
+    """Drive one update's steps (`TrackStream.updating`) with `predict_fn`."""
+    try:
+        windows = next(steps)
+    except StopIteration as done:  # nothing ready, or the same ready set as before
+        return done.value
+    try:
+        out = predict_fn(windows)
+    except Exception as exc:  # noqa: BLE001 - the stream words it as a ModelError
+        out = exc
+    try:
+        steps.send(out)
+    except StopIteration as done:
+        return done.value
+    raise RuntimeError("a stream update asks for one prediction")  # pragma: no cover
 
 
 class TrackStream:
@@ -103,22 +122,30 @@ class TrackStream:
         Returns the :class:`StreamResult` at the last grid point <= timestamp.
         Raises InputError (state unchanged) for any malformed input.
         """
-        t = check_number(timestamp, "timestamp")
-        ids, xy = detections_to_arrays(detections)
-        ids = check_ids(ids)
-        xy = check_xy(xy, ids)
-        with self._lock:
-            return self._update(t, ids, xy)
+        return run_update(self.updating(timestamp, detections), self._predict_fn)
 
     def update_arrays(self, timestamp: float, ids: Sequence[Hashable], xy: Any) -> StreamResult:
         """Array form of :meth:`update`: ``ids`` (n,) distinct hashable ids, ``xy`` (n, 2) positions."""
         t = check_number(timestamp, "timestamp")
         ids = check_ids(ids)
-        xy = check_xy(xy, ids)
-        with self._lock:
-            return self._update(t, ids, xy)
+        return run_update(self._locked(t, ids, check_xy(xy, ids)), self._predict_fn)
 
-    def _update(self, t: float, ids: List[Hashable], xy: np.ndarray) -> StreamResult:
+    def updating(self, timestamp: float, detections: Mapping[Hashable, Tuple[float, float]]) -> UpdateSteps:
+        """:meth:`update` in steps, for predicting many streams' updates in one call (`run_update`,
+        `pishgu_edge.stream_group`): checks the input now (InputError), then gives a generator that yields
+        the float32 windows to predict (at most once; not at all when nothing is ready), takes the
+        predictions (or the exception that predicting raised) by ``send`` and returns the StreamResult.
+        The stream stays locked from the first step to the last (close the generator to give it up)."""
+        t = check_number(timestamp, "timestamp")
+        ids, xy = detections_to_arrays(detections)
+        ids = check_ids(ids)
+        return self._locked(t, ids, check_xy(xy, ids))
+
+    def _locked(self, t: float, ids: List[Hashable], xy: np.ndarray) -> UpdateSteps:
+        with self._lock:
+            return (yield from self._update(t, ids, xy))
+
+    def _update(self, t: float, ids: List[Hashable], xy: np.ndarray) -> UpdateSteps:
         # -------- the last checks that need the state; nothing is changed before them
         if self._last_t is not None and not t > self._last_t:
             raise InputError("timestamp %r is not after the previous update's %r; timestamps must strictly "
@@ -180,7 +207,7 @@ class TrackStream:
                         "(median speed %.3g): wrong units or frame rate? (they were restarted, the detections kept; "
                         "a larger max_speed (--max-speed on the command line), or inf, accepts them)"
                         % (repeated, measured.size, t, self.max_speed, float(np.median(measured)) * self.fps))
-        result = self._predict(K)
+        result = yield from self._predict(K)
         if self.retime:
             result = self._retimed(u, K, t)
         return result.with_restarted(restarted) if restarted else result
@@ -296,7 +323,7 @@ class TrackStream:
                         pc: np.ndarray) -> np.ndarray:
         return fit_correction(self._state.det_u[C], self._state.det_p[C], K, luc, lpc, u, pc, self._fit_u, _SNAP)
 
-    def _predict(self, K: int) -> StreamResult:
+    def _predict(self, K: int) -> UpdateSteps:
         cap = self._state.cap
         mask = self._state.last_k[:cap] == K  # a sample at K implies _hlen >= 1
         if self.min_history > 1:
@@ -329,12 +356,10 @@ class TrackStream:
                     vel = np.zeros_like(first)
                 back = np.arange(t_in - h, 0, -1, dtype=np.float64)
                 windows[rows, : t_in - h] = first[:, None, :] - back[None, :, None] * vel[:, None, :]
-        windows32 = np.ascontiguousarray(windows, dtype=np.float32)
-        try:
-            out = self._predict_fn(windows32)
-        except Exception as exc:  # never an InputError from here: that would claim "state unchanged"
+        out = yield np.ascontiguousarray(windows, dtype=np.float32)
+        if isinstance(out, BaseException):  # never an InputError from here: that would claim "state unchanged"
             raise ModelError("predict_fn failed on a frame of %d tracks (%s: %s); this update's detections "
-                             "were kept" % (r, type(exc).__name__, exc)) from exc
+                             "were kept" % (r, type(out).__name__, out)) from out
         try:
             out = np.asarray(out)
         except Exception:

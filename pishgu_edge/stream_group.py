@@ -1,0 +1,64 @@
+"""Many streams' updates predicted together: one `Predictor.predict_frames` call for all of them.
+
+A site gateway or the service's camera shards update many `TrackStream`s at once; predicting each camera's ready
+tracks alone would cost one model call per camera. `update_together` runs every update up to the windows it needs
+(`TrackStream.updating`), predicts all of them in one call and hands each stream its own part back.
+"""
+from typing import Any, List, Mapping, Sequence, Tuple
+
+from .tracks import TrackStream, UpdateSteps
+
+__all__ = ["update_together"]
+
+
+def update_together(predictor: Any, updates: Sequence[Tuple[TrackStream, float, Mapping[Any, Any]]]) -> List[Any]:
+    """Per ``(stream, timestamp, detections)`` (distinct streams), what ``stream.update(timestamp, detections)``
+    returns, with the windows of all of them predicted by one ``predictor.predict_frames`` call (each frame checked
+    alone: one that fails fails only its own update). A failing update's place holds its exception (InputError:
+    that stream unchanged; ModelError: its detections kept, no prediction), the others are unaffected."""
+    out: List[Any] = [None] * len(updates)
+    pending: List[Tuple[int, UpdateSteps, Any]] = []
+    try:
+        for k, (stream, timestamp, detections) in enumerate(updates):
+            try:
+                steps = stream.updating(timestamp, detections)
+                pending.append((k, steps, next(steps)))
+            except StopIteration as done:  # nothing to predict
+                out[k] = done.value
+            except Exception as e:  # noqa: BLE001 - this update's answer; the others go on
+                out[k] = e
+        if pending:
+            futures = _predict_all(predictor, [windows for _, _, windows in pending])
+            for (k, steps, _), future in zip(pending, futures):
+                out[k] = _finish(steps, future)
+            pending = []
+    finally:
+        for _, steps, _ in pending:  # unwinding after an error of predict_frames itself: unlock the streams
+            steps.close()
+    return out
+
+
+def _predict_all(predictor: Any, frames: List[Any]) -> List[Any]:
+    try:
+        return predictor.predict_frames(frames, errors="return")
+    except Exception:  # noqa: BLE001 - the combined call failed (MemoryError, say): each frame alone
+        return [_or_error(predictor.predict, frame) for frame in frames]
+
+
+def _or_error(fn: Any, frame: Any) -> Any:
+    try:
+        return fn(frame)
+    except Exception as e:  # noqa: BLE001 - that stream's update answers it
+        return e
+
+
+def _finish(steps: UpdateSteps, future: Any) -> Any:
+    try:
+        steps.send(future)
+    except StopIteration as done:
+        return done.value
+    except Exception as e:  # noqa: BLE001 - a ModelError of this stream
+        return e
+    steps.close()  # pragma: no cover - a stream update predicts once
+    raise RuntimeError("a stream update asks for one prediction")  # pragma: no cover
+
