@@ -106,6 +106,7 @@ class PishguDeployment:
         request_limits = dict(request_limits or {})
         self._max_body = int(request_limits.get("max_body_bytes", limits.MAX_BODY_BYTES))
         self._body_timeout = float(request_limits.get("body_timeout_s", limits.BODY_TIMEOUT_S))
+        self._bodies = limits.BodyBudget(request_limits.get("max_inflight_bytes", limits.MAX_INFLIGHT_BYTES))
         # one model thread: batches run in arrival order, and the event loop stays free for I/O
         self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
         options = dict(stream_options or {})
@@ -183,11 +184,15 @@ class PishguDeployment:
             return _answer({"error": f"{path} takes {routes[path]}"}, 405)
         if path == "/healthz":  # open: load balancers probe it without credentials
             return _answer({"status": "ok", "model": self.spec.name})
+        with self._bodies.hold() as share:  # the body and what is parsed from it live until the answer
+            return await self._answer_request(request, path, share)
+
+    async def _answer_request(self, request: Request, path: str, share: Any) -> Response:
         try:
             limits.check_token(request.headers, self._token)
             if path == "/model":
                 return _answer(self._card)
-            document = await limits.parse_body(request, self._max_body, self._body_timeout)
+            document = await limits.parse_body(request, self._max_body, self._body_timeout, share)
             if path == "/streams":
                 cameras = streams.parse_cameras(document, MAX_SUBJECTS)
                 return _answer({"model": self.spec.name, "cameras": await self._streams.update(cameras)})
@@ -222,7 +227,8 @@ def build(model: str = DEFAULT_MODEL, replicas: int = 1, max_batch_size: int = D
           max_ongoing_requests: Optional[int] = None, max_speed: Optional[float] = None,
           max_queued_requests: int = DEFAULT_MAX_QUEUED, api_token: Optional[str] = None,
           max_body_bytes: int = limits.MAX_BODY_BYTES, body_timeout_s: float = limits.BODY_TIMEOUT_S,
-          stream_shards: int = streams.DEFAULT_SHARDS, stream_max_cameras: int = streams.DEFAULT_MAX_CAMERAS,
+          max_inflight_bytes: int = limits.MAX_INFLIGHT_BYTES, stream_shards: int = streams.DEFAULT_SHARDS,
+          stream_max_cameras: int = streams.DEFAULT_MAX_CAMERAS,
           stream_max_tracks: int = streams.DEFAULT_MAX_TRACKS, stream_idle_s: float = streams.DEFAULT_IDLE_S,
           **options: Any):
     """The Serve application: `replicas` replicas of `model`, each with `threads` onnxruntime threads
@@ -232,13 +238,15 @@ def build(model: str = DEFAULT_MODEL, replicas: int = 1, max_batch_size: int = D
     `max_queued_requests` wait at each proxy, and further requests get 503 with ``Retry-After``.
     `api_token` (default: the PISHGU_API_TOKEN environment variable of the process that builds; none: open)
     makes every route but /healthz require ``Authorization: Bearer <token>``. Bodies over `max_body_bytes`
-    get 413, bodies slower than `body_timeout_s` 408. Camera streams (``/streams``): `stream_shards` shard
+    get 413, bodies slower than `body_timeout_s` 408; a replica holds at most `max_inflight_bytes` of request
+    bodies at once (beyond: 503 + Retry-After). Camera streams (``/streams``): `stream_shards` shard
     actors, each holding at most `stream_max_cameras` cameras of at most `stream_max_tracks` live tracks,
     cameras unseen for `stream_idle_s` seconds evicted. Further keywords are Serve deployment options
     (``health_check_period_s=1.0``, ``logging_config={...}``, ...)."""
     resolve(model)  # an unknown model fails here, not in replicas that Serve would retry
     size, wait = _batch_options(max_batch_size, batch_wait_ms)
     for name, value in (("replicas", replicas), ("threads", threads), ("max_body_bytes", max_body_bytes),
+                        ("max_inflight_bytes", max_inflight_bytes),
                         ("stream_shards", stream_shards), ("max_queued_requests", max_queued_requests)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise PishguError(f"{name} must be an integer >= 1, got {value!r}")
@@ -253,7 +261,10 @@ def build(model: str = DEFAULT_MODEL, replicas: int = 1, max_batch_size: int = D
                 "backpressure_config": BackpressureConfig(status_code=503, retry_after_s=RETRY_AFTER_S),
                 "user_config": {"max_batch_size": size, "batch_wait_ms": wait},
                 "ray_actor_options": {"num_cpus": float(num_cpus)}}
-    request_limits = {"max_body_bytes": max_body_bytes, "body_timeout_s": float(body_timeout_s)}
+    if max_inflight_bytes < max_body_bytes:
+        raise PishguError(f"max_inflight_bytes ({max_inflight_bytes}) must be >= max_body_bytes ({max_body_bytes})")
+    request_limits = {"max_body_bytes": max_body_bytes, "body_timeout_s": float(body_timeout_s),
+                      "max_inflight_bytes": max_inflight_bytes}
     stream_options = {"shards": stream_shards, "max_cameras": stream_max_cameras, "max_tracks": stream_max_tracks,
                       "idle_s": float(stream_idle_s)}
     return PishguDeployment.options(**dict(settings, **options)).bind(
@@ -262,7 +273,8 @@ def build(model: str = DEFAULT_MODEL, replicas: int = 1, max_batch_size: int = D
 
 _BUILD_ARGS = {"model": str, "replicas": int, "max_batch_size": int, "batch_wait_ms": float, "threads": int,
                "num_cpus": float, "max_ongoing_requests": int, "max_speed": float, "max_queued_requests": int,
-               "max_body_bytes": int, "body_timeout_s": float, "stream_shards": int, "stream_max_cameras": int,
+               "max_body_bytes": int, "body_timeout_s": float, "max_inflight_bytes": int, "stream_shards": int,
+               "stream_max_cameras": int,
                "stream_max_tracks": int, "stream_idle_s": float}
 
 

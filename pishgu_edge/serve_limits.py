@@ -5,6 +5,7 @@ by a JSON reader that refuses what the standard one lets through silently (dupli
 cannot be written back as UTF-8, nesting too deep), and every answer, errors included, is JSON.
 """
 import asyncio
+import contextlib
 import hmac
 import json
 import os
@@ -19,6 +20,9 @@ except ImportError:  # pragma: no cover - the standard library serves alike, slo
 
 #: Largest request body (bytes): a 20,000-subject frame of 8 steps is about 6 MB of JSON.
 MAX_BODY_BYTES = 8 * 2 ** 20
+#: Bytes of request bodies one replica holds at once (arrived, parsed, being answered): 8 bodies of the largest size.
+#: Beyond it a request gets 503 + Retry-After, so a flood of large bodies cannot grow a replica past its bound.
+MAX_INFLIGHT_BYTES = 64 * 2 ** 20
 #: Seconds a client has to send its whole body; a slower one gets 408 and frees its slot.
 BODY_TIMEOUT_S = 5.0
 #: Frames in one ``{"frames": [...]}`` request and cameras in one ``/streams`` request.
@@ -65,9 +69,40 @@ def parse_json(body: bytes) -> Any:
         raise RequestError(f"the request body is not JSON ({e})") from None
 
 
-async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: float = BODY_TIMEOUT_S) -> bytes:
+class BodyBudget:
+    """The request-body bytes a replica holds, against its `limit`. Requests `hold` their share for as long as they
+    are being answered (the event loop is the only user: no lock)."""
+
+    def __init__(self, limit: int = MAX_INFLIGHT_BYTES) -> None:
+        self.limit, self.used = int(limit), 0
+
+    @contextlib.contextmanager
+    def hold(self):
+        share = _Share(self)
+        try:
+            yield share
+        finally:
+            self.used -= share.bytes
+
+
+class _Share:
+    def __init__(self, budget: BodyBudget) -> None:
+        self.budget, self.bytes = budget, 0
+
+    def take(self, n: int) -> None:
+        budget = self.budget
+        if budget.used + n > budget.limit:
+            raise RequestError(f"this replica already holds {budget.used} bytes of request bodies, its limit is "
+                               f"{budget.limit}: retry", 503)
+        budget.used += n
+        self.bytes += n
+
+
+async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: float = BODY_TIMEOUT_S,
+                    share: Optional[_Share] = None) -> bytes:
     """The body of a Starlette request, refused with 413 past `max_bytes` (before reading, when
-    Content-Length says so) and with 408 when it takes longer than `timeout_s` to arrive."""
+    Content-Length says so), with 408 when it takes longer than `timeout_s` to arrive, and with 503 when
+    the replica's `BodyBudget` (`share` of it) is spent: what arrives is counted as it arrives."""
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -83,6 +118,8 @@ async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: fl
             total += len(chunk)
             if total > max_bytes:
                 raise RequestError(f"the body exceeds the limit of {max_bytes} bytes", 413)
+            if share is not None:
+                share.take(len(chunk))
             parts.append(chunk)
         return b"".join(parts)
 
@@ -92,8 +129,8 @@ async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: fl
         raise RequestError(f"the body did not arrive within {timeout_s:g} s", 408) from None
 
 
-async def parse_body(request: Any, max_bytes: int, timeout_s: float) -> Any:
-    body = await read_body(request, max_bytes, timeout_s)
+async def parse_body(request: Any, max_bytes: int, timeout_s: float, share: Optional[_Share] = None) -> Any:
+    body = await read_body(request, max_bytes, timeout_s, share)
     if len(body) <= PARSE_INLINE_BYTES:
         return parse_json(body)
     # a large document takes tens of milliseconds to parse: not on the loop that serves everyone

@@ -84,7 +84,7 @@ def test_strict_json_refuses_what_json_lets_through():
 
 
 def test_body_limits_and_token_check():
-    from pishgu_edge.serve_limits import RequestError, check_token, read_body
+    from pishgu_edge.serve_limits import BodyBudget, RequestError, check_token, read_body
 
     class Fake:
         def __init__(self, headers, chunks, delay=0.0):
@@ -101,6 +101,18 @@ def test_body_limits_and_token_check():
         with pytest.raises(RequestError) as info:
             asyncio.run(read_body(request, 10, 0.25))
         assert info.value.status == status
+    # a replica's body budget: what arrives is counted, a request past the budget gets 503, a finished one
+    # gives its share back (also when it failed)
+    budget = BodyBudget(10)
+    with budget.hold() as first:
+        assert asyncio.run(read_body(Fake({}, [b"x" * 6]), 10, 1.0, first)) == b"x" * 6 and budget.used == 6
+        with budget.hold() as second, pytest.raises(RequestError) as info:
+            asyncio.run(read_body(Fake({}, [b"y" * 3, b"y" * 3]), 10, 1.0, second))
+        assert info.value.status == 503 and "holds 9 bytes" in str(info.value) and budget.used == 6
+    assert budget.used == 0
+    with budget.hold() as again:
+        assert asyncio.run(read_body(Fake({}, [b"z" * 10]), 10, 1.0, again)) == b"z" * 10
+    assert budget.used == 0
     check_token({}, None)
     check_token({"authorization": f"Bearer {TOKEN}"}, TOKEN)
     for headers in ({}, {"authorization": "Bearer wrong"}, {"authorization": TOKEN}):
