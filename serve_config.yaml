@@ -27,7 +27,7 @@ applications:
       max_queued_requests: 64   # waiting at each proxy when all replicas are busy; beyond: 503 + Retry-After
       max_body_bytes: 8388608   # larger bodies: 413
       body_timeout_s: 5         # a body slower than this: 408 (slow clients free their slot)
-      max_inflight_bytes: 67108864  # request bodies one replica holds at once; beyond: 503 + Retry-After
+      max_inflight_bytes: 16777216  # request bodies one replica parses at once; beyond: 503 + Retry-After
       stream_shards: 4          # camera-stream shard actors (/streams); each camera lives in exactly one
       stream_max_cameras: 4096  # per shard
       stream_max_tracks: 256    # live tracks per camera

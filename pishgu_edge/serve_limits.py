@@ -20,9 +20,9 @@ except ImportError:  # pragma: no cover - the standard library serves alike, slo
 
 #: Largest request body (bytes): a 20,000-subject frame of 8 steps is about 6 MB of JSON.
 MAX_BODY_BYTES = 8 * 2 ** 20
-#: Bytes of request bodies one replica holds at once (arrived, parsed, being answered): 8 bodies of the largest size.
-#: Beyond it a request gets 503 + Retry-After, so a flood of large bodies cannot grow a replica past its bound.
-MAX_INFLIGHT_BYTES = 64 * 2 ** 20
+#: Bytes of request bodies one replica parses and answers at once: two bodies of the largest size (their parsed JSON
+#: takes about 10x their bytes). Beyond it a request gets 503 + Retry-After (benchmarks/replica_memory.py).
+MAX_INFLIGHT_BYTES = 16 * 2 ** 20
 #: Seconds a client has to send its whole body; a slower one gets 408 and frees its slot.
 BODY_TIMEOUT_S = 5.0
 #: Frames in one ``{"frames": [...]}`` request and cameras in one ``/streams`` request.
