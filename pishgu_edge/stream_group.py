@@ -4,14 +4,39 @@ A site gateway or the service's camera shards update many `TrackStream`s at once
 tracks alone would cost one model call per camera. `update_together` runs every update up to the windows it needs
 (`TrackStream.updating`), predicts all of them in one call and hands each stream its own part back.
 """
-from typing import Any, List, Mapping, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Generator, List, Mapping, Sequence, Tuple
 
-from .tracks import TrackStream, UpdateSteps
+import numpy as np
 
-__all__ = ["update_together"]
+from .stream_result import StreamResult
+
+if TYPE_CHECKING:  # tracks imports this module
+    from .tracks import TrackStream
+
+__all__ = ["update_together", "run_update", "UpdateSteps"]
+
+# An update in steps: yields the windows to predict, is sent the predictions, returns the StreamResult.
+UpdateSteps = Generator[np.ndarray, Any, StreamResult]
 
 
-def update_together(predictor: Any, updates: Sequence[Tuple[TrackStream, float, Mapping[Any, Any]]]) -> List[Any]:
+def run_update(steps: UpdateSteps, predict_fn: Callable[[np.ndarray], Any]) -> StreamResult:
+    """Drive one update's steps (`TrackStream.updating`) with `predict_fn`."""
+    try:
+        windows = next(steps)
+    except StopIteration as done:  # nothing ready, or the same ready set as before
+        return done.value
+    try:
+        out = predict_fn(windows)
+    except Exception as exc:  # noqa: BLE001 - the stream words it as a ModelError
+        out = exc
+    try:
+        steps.send(out)
+    except StopIteration as done:
+        return done.value
+    raise RuntimeError("a stream update asks for one prediction")  # pragma: no cover
+
+
+def update_together(predictor: Any, updates: Sequence[Tuple["TrackStream", float, Mapping[Any, Any]]]) -> List[Any]:
     """Per ``(stream, timestamp, detections)`` (distinct streams), what ``stream.update(timestamp, detections)``
     returns, with the windows of all of them predicted by one ``predictor.predict_frames`` call (each frame checked
     alone: one that fails fails only its own update). A failing update's place holds its exception (InputError:

@@ -5,7 +5,9 @@ from typing import Any, Dict, Hashable, Iterator, Optional, Tuple
 
 import numpy as np
 
-__all__ = ["StreamResult"]
+from .track_state import NO_SAMPLE
+
+__all__ = ["StreamResult", "retimed"]
 
 
 class StreamResult:
@@ -90,3 +92,29 @@ class StreamResult:
     def __repr__(self) -> str:
         return "StreamResult(time=%r, n=%d, t_out=%d, coasting=%d, restarted=%d)" % (
             self.time, len(self.ids), self.times.shape[0], int(self.coasting.sum()), len(self.restarted))
+
+
+def retimed(state: Any, t: float, u: float, K: int, fps: float, t_out: int, max_gap_u: float,
+            snap: float) -> StreamResult:
+    """Every track's last prediction in a stream's `state` (`TrackSlots` with retime fields) re-timed to the
+    update's timestamp ``t`` (grid units u); tracks not predicted at K coast while their last detection is within
+    ``max_gap_u`` grid units and u within their prediction's horizon (``snap`` grid units of tolerance); instants
+    past the horizon hold the last predicted point (never extrapolated)."""
+    cap = state.cap
+    steps = np.arange(1, t_out + 1, dtype=np.float64)
+    times = t + steps / fps
+    sel = (state.pred_k[:cap] != NO_SAMPLE) & (state.pred_serial[:cap] == state.serial[:cap]) \
+        & (state.last_u[:cap] >= u - max_gap_u - snap) \
+        & (state.pred_k[:cap] >= u - t_out - snap)  # the prediction has not run out
+    slots = np.flatnonzero(sel)
+    if not slots.size:
+        return StreamResult(t, (), times, np.zeros((0, t_out, 2), np.float32), np.zeros(0, np.int64))
+    k = state.pred_k[slots]
+    q = np.minimum((u - k)[:, None] + steps[None, :], t_out)  # grid steps after each prediction, capped at its horizon
+    i = np.minimum(np.floor(q).astype(np.int64), t_out - 1)
+    path = state.pred_path[slots]
+    rows = np.arange(slots.size)[:, None]
+    a, b = path[rows, i], path[rows, i + 1]
+    positions = (a + (q - i)[:, :, None] * (b - a)).astype(np.float32)
+    ids = tuple([state.slot_id[s] for s in slots.tolist()])
+    return StreamResult(t, ids, times, positions, state.pred_obs[slots].copy(), coasting=k != K, age=(u - k) / fps)

@@ -12,42 +12,23 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any, Callable, Dict, Generator, Hashable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Hashable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .checks import check_ids, check_number, check_stream_options, check_xy, detections_to_arrays
 from .errors import InputError, ModelError, show
 from .history_fit import fit_correction
-from .stream_result import StreamResult
+from .stream_group import UpdateSteps, run_update
+from .stream_result import StreamResult, retimed
 from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots
 
-__all__ = ["TrackStream", "StreamResult", "run_update"]
+__all__ = ["TrackStream", "StreamResult"]
 
 _SNAP = 1e-4  # grid steps: a detection this close to a grid point counts as on it
 _MAX_STEPS = float(2 ** 50)  # |timestamp - origin| * fps beyond this is refused
 
 PredictFn = Callable[[np.ndarray], Any]
-# An update in steps: yields the windows to predict, is sent the predictions, returns the StreamResult.
-UpdateSteps = Generator[np.ndarray, Any, StreamResult]
-
-
-def run_update(steps: UpdateSteps, predict_fn: PredictFn) -> StreamResult:
-    """Drive one update's steps (`TrackStream.updating`) with `predict_fn`."""
-    try:
-        windows = next(steps)
-    except StopIteration as done:  # nothing ready, or the same ready set as before
-        return done.value
-    try:
-        out = predict_fn(windows)
-    except Exception as exc:  # noqa: BLE001 - the stream words it as a ModelError
-        out = exc
-    try:
-        steps.send(out)
-    except StopIteration as done:
-        return done.value
-    raise RuntimeError("a stream update asks for one prediction")  # pragma: no cover
-
 
 class TrackStream:
     """Feed detections frame by frame; get one batched prediction per model frame.
@@ -209,7 +190,7 @@ class TrackStream:
                         % (repeated, measured.size, t, self.max_speed, float(np.median(measured)) * self.fps))
         result = yield from self._predict(K)
         if self.retime:
-            result = self._retimed(u, K, t)
+            result = retimed(self._state, t, u, K, self.fps, self.t_out, self.max_gap * self.fps, _SNAP)
         return result.with_restarted(restarted) if restarted else result
 
     def _implausible(self, C: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float,
@@ -390,30 +371,6 @@ class TrackStream:
         result = StreamResult(time, ids, times, positions, observed)
         self._cache = (K, serials, result)
         return result
-
-    def _retimed(self, u: float, K: int, t: float) -> StreamResult:
-        """Every track's last prediction re-timed to the update's timestamp ``t`` (grid units u);
-        tracks not predicted at K coast while their last detection is within max_gap and u within their
-        prediction's horizon; instants past the horizon hold the last predicted point (never extrapolated)."""
-        cap = self._state.cap
-        times = t + self._steps / self.fps
-        sel = (self._state.pred_k[:cap] != NO_SAMPLE) & (self._state.pred_serial[:cap] == self._state.serial[:cap]) \
-            & (self._state.last_u[:cap] >= u - self.max_gap * self.fps - _SNAP) \
-            & (self._state.pred_k[:cap] >= u - self.t_out - _SNAP)  # the prediction has not run out
-        slots = np.flatnonzero(sel)
-        if not slots.size:
-            return StreamResult(t, (), times, np.zeros((0, self.t_out, 2), np.float32), np.zeros(0, np.int64))
-        k = self._state.pred_k[slots]
-        q = (u - k)[:, None] + self._steps[None, :]  # (m, t_out): instants in grid steps after each prediction
-        q = np.minimum(q, self.t_out)  # beyond the horizon: its last predicted point, never extrapolated
-        i = np.minimum(np.floor(q).astype(np.int64), self.t_out - 1)
-        path = self._state.pred_path[slots]
-        rows = np.arange(slots.size)[:, None]
-        a, b = path[rows, i], path[rows, i + 1]
-        positions = (a + (q - i)[:, :, None] * (b - a)).astype(np.float32)
-        ids = tuple([self._state.slot_id[s] for s in slots.tolist()])
-        return StreamResult(t, ids, times, positions, self._state.pred_obs[slots].copy(), coasting=k != K,
-                            age=(u - k) / self.fps)
 
     # ------------------------------------------------------------- inspection
     def __len__(self) -> int:
