@@ -4,14 +4,11 @@ A site gateway or the service's camera shards update many `TrackStream`s at once
 tracks alone would cost one model call per camera. `update_together` runs every update up to the windows it needs
 (`TrackStream.updating`), predicts all of them in one call and hands each stream its own part back.
 """
-from typing import TYPE_CHECKING, Any, Callable, Generator, List, Mapping, Sequence, Tuple
+from typing import Any, Callable, Generator, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
 from .stream_result import StreamResult
-
-if TYPE_CHECKING:  # tracks imports this module
-    from .tracks import TrackStream
 
 __all__ = ["update_together", "run_update", "UpdateSteps"]
 
@@ -36,7 +33,7 @@ def run_update(steps: UpdateSteps, predict_fn: Callable[[np.ndarray], Any]) -> S
     raise RuntimeError("a stream update asks for one prediction")  # pragma: no cover
 
 
-def update_together(predictor: Any, updates: Sequence[Tuple["TrackStream", float, Mapping[Any, Any]]]) -> List[Any]:
+def update_together(predictor: Any, updates: Sequence[Tuple[Any, float, Mapping[Any, Any]]]) -> List[Any]:
     """Per ``(stream, timestamp, detections)`` (distinct streams), what ``stream.update(timestamp, detections)``
     returns, with the windows of all of them predicted by one ``predictor.predict_frames`` call (each frame checked
     alone: one that fails fails only its own update). A failing update's place holds its exception (InputError:
