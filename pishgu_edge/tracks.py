@@ -30,6 +30,7 @@ _MAX_STEPS = float(2 ** 50)  # |timestamp - origin| * fps beyond this is refused
 
 PredictFn = Callable[[np.ndarray], Any]
 
+
 class TrackStream:
     """Feed detections frame by frame; get one batched prediction per model frame.
 
@@ -193,8 +194,8 @@ class TrackStream:
             result = retimed(self._state, t, u, K, self.fps, self.t_out, self.max_gap * self.fps, _SNAP)
         return result.with_restarted(restarted) if restarted else result
 
-    def _implausible(self, C: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float,
-                     K: int) -> Tuple[np.ndarray, np.ndarray]:
+    def _implausible(self, C: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float, K: int,
+                     fit: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
         """Per continuing track (slots C, last detections at grid units lu, new positions P): whether its
         new grid samples would step farther than max_speed / fps (from its previous sample, or along the
         segment from its previous detection), and the step it implies (NaN where nothing was measured)."""
@@ -210,9 +211,8 @@ class TrackStream:
         seg = np.sqrt(np.square(P - lp).sum(1)) / denom  # distance per grid step along the segment
         bad = (nc >= 2) & (seg > self._max_step)
         first = lp + ((K - nc + 1 - lu) / denom)[:, None] * (P - lp)  # the first new sample
-        if self._fit_u > 0:  # as _ingest will fit it (one grid point crossed; across a gap: interpolated)
-            one = np.flatnonzero(nc == 1)
-            first[one] += self._fit_correction(C[one], K, lu[one], lp[one], u, P[one])
+        if fit is not None:  # the sample as _ingest will write it (`fit`: its corrections, 0 across gaps)
+            first += fit[idx]
         prev_k = K - nc
         has_prev = (self._state.hlen[C] > 0) & (self._state.last_k[C] == prev_k)
         link = np.sqrt(np.square(first - self._state.hist[C, prev_k % self.t_in]).sum(1))
@@ -232,13 +232,14 @@ class TrackStream:
         fresh = (u - lu) > self.max_gap * self.fps + _SNAP  # gap too long: restart
         if new_pos:
             fresh[new_pos] = True
+        fit = self._fit_corrections(S, lu, P, u, K, fresh) if self._fit_u > 0 else None
         jumped = np.zeros(0, dtype=np.intp)
         repeated, measured = 0, np.zeros(0)
         if self._max_step is not None:
             self._state.jumped[S[fresh]] = False  # new or after a long gap: a fresh start
             cont = np.flatnonzero(~fresh)
             if cont.size:
-                bad, steps = self._implausible(S[cont], lu[cont], P[cont], u, K)
+                bad, steps = self._implausible(S[cont], lu[cont], P[cont], u, K, None if fit is None else fit[cont])
                 jumped = cont[bad]
                 fresh[jumped] = True
                 seen = ~np.isnan(steps)
@@ -262,6 +263,7 @@ class TrackStream:
                 self._state.det_u[F] = -np.inf
             keep = ~fresh
             C, luc, pc = S[keep], lu[keep], P[keep]
+            fit = None if fit is None else fit[keep]
         if C.size:
             ncross = K - np.floor(luc).astype(np.int64)  # grid points in (last detection, now]
             top = int(ncross.max())
@@ -272,9 +274,7 @@ class TrackStream:
                 if top == 1 and int(ncross.min()) == 1:  # the common case: one grid point each
                     w = ((K - luc) / denom)[:, None]
                     sample = (1.0 - w) * lpc + w * pc
-                    if self._fit_u > 0:
-                        sample += self._fit_correction(C, K, luc, lpc, u, pc)
-                    self._state.hist[C, K % t_in] = sample
+                    self._state.hist[C, K % t_in] = sample if fit is None else sample + fit
                     self._state.hlen[C] = np.minimum(t_in, self._state.hlen[C] + 1)
                     self._state.last_k[C] = K
                 else:
@@ -282,10 +282,8 @@ class TrackStream:
                         m = ncross > j
                         w = ((K - j - luc[m]) / denom[m])[:, None]
                         sample = (1.0 - w) * lpc[m] + w * pc[m]
-                        if self._fit_u > 0 and j == 0:  # across a gap: interpolation (so the gate's segment holds)
-                            one = np.flatnonzero(ncross[m] == 1)
-                            rows = np.flatnonzero(m)[one]
-                            sample[one] += self._fit_correction(C[rows], K, luc[rows], lpc[rows], u, pc[rows])
+                        if fit is not None and j == 0:
+                            sample += fit[m]
                         self._state.hist[C[m], (K - j) % t_in] = sample
                     has = ncross > 0
                     H = C[has]
@@ -300,9 +298,19 @@ class TrackStream:
             self._state.det_next[S] += 1
         return jumped, repeated, measured
 
-    def _fit_correction(self, C: np.ndarray, K: int, luc: np.ndarray, lpc: np.ndarray, u: float,
-                        pc: np.ndarray) -> np.ndarray:
-        return fit_correction(self._state.det_u[C], self._state.det_p[C], K, luc, lpc, u, pc, self._fit_u, _SNAP)
+    def _fit_corrections(self, S: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float, K: int,
+                         fresh: np.ndarray) -> np.ndarray:
+        """Per detection of slots S, what the history fit adds to the interpolated sample at K: computed once
+        for the gate and the history, only for continuing tracks whose last detection is in the step before K
+        (one grid point crossed); 0 elsewhere (across a gap the sample stays the interpolation)."""
+        fit = np.zeros((S.size, 2))
+        cont = np.flatnonzero(~fresh)
+        one = cont[K - np.floor(lu[cont]).astype(np.int64) == 1]
+        if one.size:
+            C = S[one]
+            fit[one] = fit_correction(self._state.det_u[C], self._state.det_p[C], K, lu[one], self._state.last_p[C],
+                                      u, P[one], self._fit_u, _SNAP)
+        return fit
 
     def _predict(self, K: int) -> UpdateSteps:
         cap = self._state.cap
