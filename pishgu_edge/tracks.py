@@ -299,17 +299,19 @@ class TrackStream:
         return jumped, repeated, measured
 
     def _fit_corrections(self, S: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float, K: int,
-                         fresh: np.ndarray) -> np.ndarray:
+                         fresh: np.ndarray) -> Optional[np.ndarray]:
         """Per detection of slots S, what the history fit adds to the interpolated sample at K: computed once
         for the gate and the history, only for continuing tracks whose last detection is in the step before K
-        (one grid point crossed); 0 elsewhere (across a gap the sample stays the interpolation)."""
-        fit = np.zeros((S.size, 2))
+        (one grid point crossed); 0 elsewhere (across a gap the sample stays the interpolation). None when no
+        track crosses a grid point (most camera frames)."""
         cont = np.flatnonzero(~fresh)
         one = cont[K - np.floor(lu[cont]).astype(np.int64) == 1]
-        if one.size:
-            C = S[one]
-            fit[one] = fit_correction(self._state.det_u[C], self._state.det_p[C], K, lu[one], self._state.last_p[C],
-                                      u, P[one], self._fit_u, _SNAP)
+        if not one.size:
+            return None
+        C = S[one]
+        fit = np.zeros((S.size, 2))
+        fit[one] = fit_correction(self._state.det_u[C], self._state.det_p[C], K, lu[one], self._state.last_p[C],
+                                  u, P[one], self._fit_u, _SNAP)
         return fit
 
     def _predict(self, K: int) -> UpdateSteps:
