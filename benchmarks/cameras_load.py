@@ -31,6 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+try:  # the serve extra's: a gateway's parse of the answers is a third of its CPU with the standard library
+    from orjson import loads as json_loads
+except ImportError:
+    json_loads = json.loads
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 PERIOD = 0.4  # 2.5 Hz
@@ -113,7 +118,7 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
                 connection.request("POST", "/streams", body, {"Content-Type": "application/json"})
                 response = connection.getresponse()
                 raw = response.read()
-                answers = json.loads(raw)["cameras"] if response.status == 200 else {}
+                answers = json_loads(raw)["cameras"] if response.status == 200 else {}
             except (OSError, http.client.HTTPException, ValueError, KeyError):
                 connection.close()
                 connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)

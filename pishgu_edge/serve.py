@@ -74,12 +74,16 @@ def _as_frame(frame: Any, t_in: int) -> Any:
 
 def _to_json(result: Any) -> Any:
     if isinstance(result, Mapping):
-        return {str(track_id): future.tolist() for track_id, future in result.items()}
-    return result.tolist()
+        return {str(track_id): future for track_id, future in result.items()}
+    return result
 
 
 def _answer(payload: Any, status: int = 200, headers: Optional[Mapping[str, str]] = None) -> Response:
-    return Response(limits.to_json_bytes(payload), status_code=status, headers=dict(headers or {}),
+    return _raw_answer(limits.to_json_bytes(payload), status, headers)
+
+
+def _raw_answer(body: bytes, status: int = 200, headers: Optional[Mapping[str, str]] = None) -> Response:
+    return Response(body, status_code=status, headers=dict(headers or {}),
                     media_type="application/json")
 
 
@@ -158,7 +162,8 @@ class PishguDeployment:
         return await self._on_model_thread(self.predictor.predict_frames, list(frames))
 
     async def streams(self, cameras: Mapping[Any, Tuple[float, Mapping[Any, Any]]]) -> Dict[str, Dict[str, Any]]:
-        """Per camera, the JSON-ready answer of its server-side stream (see `pishgu_edge.serve_streams`)."""
+        """Per camera, the answer of its server-side stream (see `pishgu_edge.serve_streams`; times and predictions
+        as numpy arrays)."""
         document = {"cameras": {str(c): {"time": t, "detections": d} for c, (t, d) in cameras.items()}}
         return await self._streams.update(streams.parse_cameras(document, MAX_SUBJECTS))
 
@@ -194,8 +199,9 @@ class PishguDeployment:
                 return _answer(self._card)
             document = await limits.parse_body(request, self._max_body, self._body_timeout, share)
             if path == "/streams":
-                cameras = streams.parse_cameras(document, MAX_SUBJECTS)
-                return _answer({"model": self.spec.name, "cameras": await self._streams.update(cameras)})
+                answers = await self._streams.update(streams.parse_cameras(document, MAX_SUBJECTS), encoded=True)
+                return _raw_answer(b'{"model":%s,"cameras":{%s}}' % (limits.to_json_bytes(self.spec.name), b",".join(
+                    limits.to_json_bytes(camera_id) + b":" + answer for camera_id, answer in answers.items())))
             frames, many = limits.frames_of(document, self.spec.t_in)
             limits.check_subjects(frames, MAX_SUBJECTS)
             frames = [_as_frame(frame, self.spec.t_in) for frame in frames]

@@ -11,6 +11,8 @@ import json
 import os
 from typing import Any, AsyncIterator, Dict, List, Mapping, Optional, Tuple
 
+import numpy as np
+
 from .errors import InputError, PishguError
 
 try:  # the `serve` extra's encoder: about 18x the standard library's floats/s on /streams answers
@@ -176,16 +178,23 @@ def error_text(error: BaseException) -> str:
     return f"internal error ({type(error).__name__}: {str(error)[:200]})"
 
 
+def _array_as_list(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def to_json_bytes(payload: Any) -> bytes:
-    """Compact JSON of an answer (finite numbers only: what the model returns is checked finite); orjson where
+    """Compact JSON of an answer (finite numbers only: what the model returns is checked finite; numpy arrays
+    as nested lists, float32 in its shortest round-trip form: half the bytes of float64's); orjson where
     installed, and the standard library, which escapes what orjson refuses (a lone surrogate in an id, a
     non-string key, an integer beyond 64 bits), for the rest."""
     if orjson is not None:
         try:
-            return orjson.dumps(payload)
+            return orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
         except (TypeError, orjson.JSONEncodeError):
             pass
-    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_array_as_list).encode()
 
 
 def count_subjects(frame: Any) -> int:

@@ -29,9 +29,11 @@ import uuid
 import zlib
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
+import numpy as np
+
 from .errors import PishguError
 from .predictor import Predictor
-from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text
+from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text, to_json_bytes
 from .stream_group import update_together
 from .tracks import TrackStream
 
@@ -73,10 +75,11 @@ def parse_cameras(request: Any, max_subjects: int) -> Dict[str, Tuple[float, Dic
 
 
 def stream_answer(result: Any, new_stream: bool) -> Dict[str, Any]:
-    """The JSON form of a `StreamResult`."""
+    """The answer of a `StreamResult`: JSON-ready but for ``times`` and each prediction, numpy arrays that
+    `to_json_bytes` writes as lists (orjson writes them without a Python list in between)."""
     ids = [str(i) for i in result.ids]
-    return {"time": result.time, "times": result.times.tolist(),
-            "predictions": dict(zip(ids, result.positions.tolist())),
+    return {"time": result.time, "times": result.times,
+            "predictions": dict(zip(ids, np.ascontiguousarray(result.positions))),
             "coasting": [i for i, c in zip(ids, result.coasting.tolist()) if c],
             "restarted": [str(i) for i in result.restarted], "new_stream": new_stream}
 
@@ -114,7 +117,9 @@ class CameraShard:
                 break
             self._cameras.popitem(last=False)
 
-    def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]]) -> Dict[str, Dict[str, Any]]:
+    def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]], encoded: bool = False) -> Dict[str, Any]:
+        """Per camera, its answer; `encoded`: as JSON bytes, which cross to the replica in a few µs where the
+        arrays of the answers would take milliseconds of Ray serialisation."""
         now = time.monotonic()
         self._evict_idle(now)
         answers: Dict[str, Dict[str, Any]] = {}
@@ -137,6 +142,8 @@ class CameraShard:
                 answers[camera_id] = {"error": error_text(result), "status": error_status(result), "new_stream": new}
             else:
                 answers[camera_id] = stream_answer(result, new)
+        if encoded:
+            return {camera_id: to_json_bytes(answer) for camera_id, answer in answers.items()}
         return answers
 
 
@@ -171,29 +178,32 @@ class ShardRouter:
             self._actors[shard] = actor
         return actor
 
-    async def _call(self, shard: int, cameras: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
+    async def _call(self, shard: int, cameras: Dict[str, Any], encoded: bool) -> Dict[str, Any]:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
 
         deadline = time.monotonic() + _SHARD_RETRY_S
         while True:
             try:
-                return await self._actor(shard).update.remote(cameras)
+                return await self._actor(shard).update.remote(cameras, encoded)
             except (ActorDiedError, ActorUnavailableError, RayActorError) as e:
                 if isinstance(e, ActorDiedError) or not isinstance(e, ActorUnavailableError):
                     self._actors.pop(shard, None)  # gone for good: the next try creates it anew
                 if time.monotonic() > deadline:
                     message = f"the stream shard of these cameras is unavailable ({type(e).__name__}); retry"
-                    return {camera_id: {"error": message, "status": 503} for camera_id in cameras}
+                    answer = {"error": message, "status": 503}
+                    return dict.fromkeys(cameras, to_json_bytes(answer) if encoded else answer)
                 await asyncio.sleep(0.2)
 
-    async def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]]) -> Dict[str, Dict[str, Any]]:
+    async def update(self, cameras: Mapping[str, Tuple[float, Mapping[str, Any]]],
+                     encoded: bool = False) -> Dict[str, Any]:
+        """Per camera, in the request's order, its answer (`encoded`: as JSON bytes, see `CameraShard.update`)."""
         parts: Dict[int, Dict[str, Any]] = {}
         for camera_id, update in cameras.items():
             parts.setdefault(shard_of(camera_id, self.shards), {})[camera_id] = update
         answers: Dict[str, Dict[str, Any]] = {}
-        for part in await asyncio.gather(*(self._call(shard, part) for shard, part in parts.items())):
+        for part in await asyncio.gather(*(self._call(shard, part, encoded) for shard, part in parts.items())):
             answers.update(part)
-        return {camera_id: answers[camera_id] for camera_id in cameras}  # in the request's order
+        return {camera_id: answers[camera_id] for camera_id in cameras}
 
     def stats(self) -> List[Dict[str, Any]]:
         return self._ray.get([self._actor(shard).stats.remote() for shard in range(self.shards)], timeout=30)

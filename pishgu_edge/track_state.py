@@ -5,7 +5,7 @@ from typing import Any, Dict, Hashable, List, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["TrackSlots", "NO_SAMPLE", "KEPT_DETECTIONS"]
+__all__ = ["TrackSlots", "NO_SAMPLE", "KEPT_DETECTIONS", "pad_short"]
 
 NO_SAMPLE = -(2 ** 62)  # last_k of a track without samples (and of a free slot)
 KEPT_DETECTIONS = 16  # recent detections a track keeps for the history fit (one model step of a 30 FPS camera: 13)
@@ -60,3 +60,20 @@ class TrackSlots:
             idx = np.asarray(slots, dtype=np.intp)
             for name, (_, _, fill) in self.fields.items():
                 getattr(self, name)[idx] = fill
+
+
+def pad_short(windows: np.ndarray, observed: np.ndarray, pad: str) -> None:
+    """Complete in place the windows (n, t_in, 2) whose tracks have fewer than t_in samples (`observed` (n,)):
+    back-extrapolated at the velocity of their samples (``pad="velocity"``, two or more) or the oldest repeated."""
+    t_in = windows.shape[1]
+    short = observed < t_in
+    if short.any():
+        for h in np.unique(observed[short]).tolist():
+            rows = np.flatnonzero(observed == h)
+            first = windows[rows, t_in - h]
+            if pad == "velocity" and h >= 2:
+                vel = (windows[rows, t_in - 1] - first) / (h - 1)
+            else:
+                vel = np.zeros_like(first)
+            back = np.arange(t_in - h, 0, -1, dtype=np.float64)
+            windows[rows, : t_in - h] = first[:, None, :] - back[None, :, None] * vel[:, None, :]

@@ -21,7 +21,7 @@ from .errors import InputError, ModelError, show
 from .history_fit import fit_correction
 from .stream_group import UpdateSteps, run_update
 from .stream_result import StreamResult, retimed
-from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots
+from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots, pad_short
 
 __all__ = ["TrackStream", "StreamResult"]
 
@@ -91,6 +91,7 @@ class TrackStream:
     def _reset(self) -> None:
         self._origin: Optional[float] = self._origin_option
         self._last_t: Optional[float] = None
+        self._ring_u = -math.inf  # grid units of the newest detection in any track's ring
         self._state = TrackSlots(self.t_in, self.t_out, self.retime, self.max_tracks, fit=self._fit_u > 0)
         self._next_serial = 0
         self._speed_restarts = 0
@@ -296,6 +297,7 @@ class TrackStream:
             self._state.det_u[S, at] = u
             self._state.det_p[S, at] = P
             self._state.det_next[S] += 1
+            self._ring_u = u
         return jumped, repeated, measured
 
     def _fit_corrections(self, S: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float, K: int,
@@ -303,7 +305,10 @@ class TrackStream:
         """Per detection of slots S, what the history fit adds to the interpolated sample at K: computed once
         for the gate and the history, only for continuing tracks whose last detection is in the step before K
         (one grid point crossed); 0 elsewhere (across a gap the sample stays the interpolation). None when no
-        track crosses a grid point (most camera frames)."""
+        kept detection lies in the window (a camera at the model's rate: the current one alone has residual 0)
+        or no track crosses a grid point (most camera frames)."""
+        if not self._ring_u - K > _SNAP - self._fit_u:
+            return None
         cont = np.flatnonzero(~fresh)
         one = cont[K - np.floor(lu[cont]).astype(np.int64) == 1]
         if not one.size:
@@ -336,17 +341,7 @@ class TrackStream:
         t_in = self.t_in
         windows = self._state.hist[ready[:, None], ((K - t_in + 1 + self._ring) % t_in)[None, :]]
         observed = self._state.hlen[ready].copy()
-        short = observed < t_in
-        if short.any():
-            for h in np.unique(observed[short]).tolist():
-                rows = np.flatnonzero(observed == h)
-                first = windows[rows, t_in - h]
-                if self.pad == "velocity" and h >= 2:
-                    vel = (windows[rows, t_in - 1] - first) / (h - 1)
-                else:
-                    vel = np.zeros_like(first)
-                back = np.arange(t_in - h, 0, -1, dtype=np.float64)
-                windows[rows, : t_in - h] = first[:, None, :] - back[None, :, None] * vel[:, None, :]
+        pad_short(windows, observed, self.pad)
         out = yield np.ascontiguousarray(windows, dtype=np.float32)
         if isinstance(out, BaseException):  # never an InputError from here: that would claim "state unchanged"
             raise ModelError("predict_fn failed on a frame of %d tracks (%s: %s); this update's detections "

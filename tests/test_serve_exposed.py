@@ -78,6 +78,14 @@ def test_strict_json_refuses_what_json_lets_through():
     answer = {"predictions": {"ped é": np.random.default_rng(0).normal(0, 1e3, (12, 2)).tolist()}, "time": 0.1,
               "new_stream": False, "coasting": [], 7: 2 ** 70}  # a non-string key and a big int: the fallback
     assert json.loads(to_json_bytes(answer)) == json.loads(json.dumps(answer))  # floats round-trip exactly
+    # arrays are written as lists, float32 in its shortest form that parses back to the same float32, by
+    # orjson and by the standard library's fallback (a lone surrogate forces it) alike
+    future = np.random.default_rng(1).normal(0, 1e3, (12, 2)).astype(np.float32)
+    for key in ("ped", "\ud800"):
+        text = to_json_bytes({"predictions": {key: future}, "times": np.arange(3.0)})
+        back = json.loads(text)
+        assert np.array_equal(np.asarray(back["predictions"][key], np.float32), future)
+        assert back["times"] == [0.0, 1.0, 2.0]
     assert frames_of({"frames": [[], {}]}, 8) == ([[], {}], True)
     with pytest.raises(RequestError, match="frame 1 must be"):
         frames_of({"frames": [[], 3]}, 8)
@@ -149,6 +157,7 @@ def test_one_failing_frame_of_any_kind_fails_alone(predictor):
 
 
 def test_camera_shard_equals_local_streams_and_announces_lost_state(predictor):
+    from pishgu_edge.serve_limits import to_json_bytes
     from pishgu_edge.serve_streams import CameraShard
 
     shard = CameraShard(MODEL, max_cameras=4, idle_s=3600.0)
@@ -175,6 +184,16 @@ def test_camera_shard_equals_local_streams_and_announces_lost_state(predictor):
     time.sleep(0.01)
     assert shard.update({"cam-0": (t + 1.0, {})})["cam-0"]["new_stream"] is True
     assert shard.stats()["cameras"] == 1
+    # the encoded answers (what crosses from a shard actor to the replica) are the same answers
+    one, two = CameraShard(MODEL), CameraShard(MODEL)
+    for t, cameras in updates[:-1]:
+        one.update({c: (t, d) for c, d in cameras.items()})
+        two.update({c: (t, d) for c, d in cameras.items()}, encoded=True)
+    t, cameras = updates[-1]
+    plain = one.update({c: (t, d) for c, d in cameras.items()})
+    encoded = two.update({c: (t, d) for c, d in cameras.items()}, encoded=True)
+    assert all(plain[c]["predictions"] for c in cameras)
+    assert {c: json.loads(a) for c, a in encoded.items()} == json.loads(to_json_bytes(plain))
 
 
 # --------------------------------------------------------------------------------------------
