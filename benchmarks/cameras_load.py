@@ -19,6 +19,7 @@ Localhost only; stops by itself.
 from __future__ import annotations
 
 import argparse
+import gc
 import http.client
 import json
 import os
@@ -31,10 +32,18 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # the serve extra's: a gateway's parse of the answers is a third of its CPU with the standard library
-    from orjson import loads as json_loads
+try:  # the serve extra's: with the standard library the gateways' own JSON takes a core of this machine
+    import orjson
+
+    json_loads = orjson.loads
+
+    def json_dumps(document) -> bytes:
+        return orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
 except ImportError:
     json_loads = json.loads
+
+    def json_dumps(document) -> bytes:
+        return json.dumps(document, default=lambda a: a.tolist()).encode()
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -92,13 +101,15 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
     20th camera, [(t, detections, answer)] for the check."""
     start, velocity = walkers(cameras, pedestrians)
     names = [f"cam-{c}" for c in range(cameras)]
-    latencies, lost, late = [], [0], [0]
+    people = [f"p{p}" for p in range(pedestrians)]
+    latencies, lost, late, thread_cpu = [], [0], [0], [0.0]
     kept = {c: [] for c in range(0, cameras, 20)}
     lock = threading.Lock()
     steps = int(seconds / PERIOD)
     origin = time.perf_counter() + 1.0
 
     def gateway(g: int) -> None:
+        cpu0 = time.thread_time()
         mine = list(range(g, cameras, gateways))
         connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
         for k in range(steps):
@@ -110,9 +121,8 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
                     late[0] += 1
             t = 1000.0 + k * PERIOD
             xy = start[mine] + velocity[mine] * (k * PERIOD)
-            detections = {names[c]: {f"p{p}": xy[i, p].tolist() for p in range(pedestrians)}
-                          for i, c in enumerate(mine)}
-            body = json.dumps({"cameras": {c: {"time": t, "detections": d} for c, d in detections.items()}}).encode()
+            detections = {names[c]: dict(zip(people, xy[i])) for i, c in enumerate(mine)}  # rows: numpy (2,)
+            body = json_dumps({"cameras": {c: {"time": t, "detections": d} for c, d in detections.items()}})
             t0 = time.perf_counter()
             try:
                 connection.request("POST", "/streams", body, {"Content-Type": "application/json"})
@@ -132,18 +142,46 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
                     if c in kept:
                         kept[c].append((t, detections[names[c]], answers.get(names[c])))
         connection.close()
+        with lock:
+            thread_cpu[0] += time.thread_time() - cpu0
 
     threads = [threading.Thread(target=gateway, args=(g,), daemon=True) for g in range(gateways)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(seconds + 120)
+    # The answers kept for the check grow to a million Python objects, which every full collection walks:
+    # with the collector on, the gateways spend more CPU in it than in parsing (a bounded run makes no cycles)
+    gc.disable()
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(seconds + 120)
+    finally:
+        gc.enable()
     ms = np.asarray(latencies) * 1000
     updates = steps * cameras
     return {"cameras": cameras, "pedestrians": pedestrians, "gateways": gateways, "seconds": seconds,
             "camera_updates_per_s": round(cameras / PERIOD, 1), "requests": len(ms), "late_sends": late[0],
             "p50_ms": round(float(np.percentile(ms, 50)), 1), "p99_ms": round(float(np.percentile(ms, 99)), 1),
-            "lost_updates": lost[0], "updates": updates}, kept
+            "lost_updates": lost[0], "updates": updates,
+            "gateway_threads_cores": round(thread_cpu[0] / (steps * PERIOD), 2)}, kept
+
+
+def cpu_seconds() -> dict:
+    """CPU seconds used so far per kind of process (Ray actors by their name, this load generator as
+    "gateways"), read from /proc (Linux); {} elsewhere."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out: dict = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            name = (stat.parent / "cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
+        except OSError:
+            continue
+        pid = int(stat.parent.name)
+        kind = "gateways" if pid == os.getpid() else name.split("ray::", 1)[1].split(" ")[0] if "ray::" in name \
+            else "ray (raylet, gcs, ...)" if "ray" in name else None
+        if kind:
+            out[kind] = out.get(kind, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
 
 
 def check(kept: dict, model: str) -> dict:
@@ -233,7 +271,12 @@ def main(argv=None) -> int:
         res["frames_per_s_64_vs_1"] = round(64 * res["predict_64_frames"]["requests_per_s"]
                                             / res["predict_one_frame"]["requests_per_s"], 1)
         print(json.dumps(res, indent=1), file=sys.stderr)
+        before, t0 = cpu_seconds(), time.perf_counter()
         summary, kept = camera_load(port, args.cameras, args.pedestrians, args.gateways, args.seconds)
+        after, wall = cpu_seconds(), time.perf_counter() - t0
+        # cores busy per kind of process during the camera phase: where a 2-core budget goes
+        summary["cores_used"] = {k: round((after[k] - before.get(k, 0.0)) / wall, 2) for k in sorted(after)
+                                 if after[k] - before.get(k, 0.0) > 0.01 * wall}
         res["cameras"] = summary
     finally:
         serve.shutdown()

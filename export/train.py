@@ -45,7 +45,7 @@ from .model import Pishgu, PishguConfig, count_parameters, field_help
 DEFAULT_DATA = Path("../shared/data")  # relative to the working directory: run from the checkout
 DEFAULT_RUNS = Path("runs")
 US101_CSV = "ngsim_us101_commonroad/us101_scenarios.csv"
-LOSSES = ("l2", "l2sum", "mse", "smoothl1")
+LOSSES = ("l2", "l2sum", "l2final", "mse", "smoothl1")
 SCHEDULES = ("none", "cosine", "onecycle", "step")
 MAX_PARAMETERS = 150_000
 VEHICLE_ROADS = ("us101",) + EXTRA_VEHICLE_SETS  # what the general vehicle model's LODO holds out
@@ -79,7 +79,8 @@ class TrainOptions:
     aug_smooth: float = field(default=0.0, metadata=field_help(
         "per scene, Gaussian time smoothing of the whole window, width uniform in [0, this] steps"))
     loss: str = field(default="l2", metadata=field_help(
-        "l2: mean L2 displacement (ADE); l2sum: summed over steps; mse; smoothl1", choices=LOSSES))
+        "l2: mean L2 displacement (ADE); l2sum: summed over steps; l2final: ADE + the last step's (FDE); mse; "
+        "smoothl1", choices=LOSSES))
     huber_beta: float = field(default=0.1, metadata=field_help("beta of smoothl1"))
     weight_decay: float = field(default=0.0, metadata=field_help("AdamW decoupled decay"))
     schedule: str = field(default="cosine", metadata=field_help("learning-rate schedule", choices=SCHEDULES))
@@ -237,8 +238,10 @@ def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
 # Training
 # --------------------------------------------------------------------------------------------
 def loss_fn(pred: torch.Tensor, true: torch.Tensor, kind: str, beta: float = 0.1) -> torch.Tensor:
-    if kind in ("l2", "l2sum"):
+    if kind in ("l2", "l2sum", "l2final"):
         d = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)  # (n, T)
+        if kind == "l2final":  # the horizon's end weighs as much as the whole path
+            return d.mean() + d[:, -1].mean()
         return d.mean() if kind == "l2" else d.sum(1).mean()
     if kind == "mse":
         return ((pred - true) ** 2).sum(-1).mean()

@@ -96,6 +96,10 @@ def test_losses():
     p, t = torch.zeros(3, 4, 2), torch.ones(3, 4, 2)
     assert math.isclose(float(train.loss_fn(p, t, "l2")), math.sqrt(2), rel_tol=1e-6)
     assert math.isclose(float(train.loss_fn(p, t, "l2sum")), 4 * math.sqrt(2), rel_tol=1e-6)
+    late = t.clone()
+    late[:, -1] = 4.0  # the last step's error (4 sqrt 2) counts in the mean and once more
+    assert math.isclose(float(train.loss_fn(p, late, "l2final")), (3 + 4) / 4 * math.sqrt(2) + 4 * math.sqrt(2),
+                        rel_tol=1e-6)
     assert math.isclose(float(train.loss_fn(p, t, "mse")), 2.0, rel_tol=1e-6)
     assert float(train.loss_fn(p, t, "smoothl1", 0.1)) == pytest.approx(2 * 0.95)
 
