@@ -1,7 +1,8 @@
 """Many cameras, one model: a Ray Serve deployment of `Predictor` (the optional extra ``serve``).
 
-Each replica holds one `Predictor`; concurrent one-frame requests are merged by ``@serve.batch`` into one
-`Predictor.predict_frames` call, run on a worker thread (never on the replica's event loop). Ways in:
+Each replica has one `Predictor`, in a worker actor of its own (`pishgu_edge.serve_worker`: a lost worker is
+answered as a JSON 503, not as Ray's plain-text 500); concurrent one-frame requests are merged by ``@serve.batch``
+into one `Predictor.predict_frames` call there, never on the replica's event loop. Ways in:
 
 - HTTP JSON: ``POST /predict`` with ``{"positions": [[[x, y], ...], ...]}`` (n subjects of t_in
   positions, oldest first) or ``{"tracks": {id: [[x, y], ...], ...}}`` answers
@@ -28,10 +29,8 @@ serve_config.yaml). ``benchmarks/load_generator.py`` is a load generator of simu
 
 ``import pishgu_edge`` never imports Ray; this module does, and says how to install it.
 """
-import asyncio
 import dataclasses
 import json
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -39,8 +38,8 @@ import numpy as np
 from . import serve_limits as limits
 from . import serve_streams as streams
 from .errors import PishguError
-from .predictor import Predictor
 from .registry import resolve
+from .serve_worker import Outcome, WorkerLink
 
 try:
     from ray import serve
@@ -64,8 +63,6 @@ DEFAULT_MAX_QUEUED = 64
 RETRY_AFTER_S = 1.0
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
-# One frame's outcome inside a batch: (result, error, batch size); exactly one of result and error is set.
-_Outcome = Tuple[Any, Optional[BaseException], int]
 
 
 def _as_frame(frame: Any, t_in: int) -> Any:
@@ -97,22 +94,22 @@ def _error(error: BaseException) -> Response:
 
 @serve.deployment(name="pishgu")
 class PishguDeployment:
-    """One `Predictor` per replica; ``user_config`` ``{"max_batch_size": B, "batch_wait_ms": W}``
+    """One `Predictor` per replica (in its worker actor); ``user_config`` ``{"max_batch_size": B, "batch_wait_ms": W}``
     sets the batching (B = 1: batching off) without restarting the replica."""
 
     def __init__(self, model: str = DEFAULT_MODEL, threads: int = 1, max_speed: Optional[float] = None,
                  api_token: Optional[str] = None, request_limits: Optional[Mapping[str, Any]] = None,
                  stream_options: Optional[Mapping[str, Any]] = None):
-        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS)
-        self.spec = self.predictor.spec
+        # the model runs in a worker actor: batches in arrival order, the event loop free for I/O, and a lost
+        # worker answered as a JSON 503 by this replica
+        self._worker = WorkerLink(model, threads, max_speed, MAX_SUBJECTS)
+        self.spec = self._worker.spec
         self._card = json.loads(json.dumps(dataclasses.asdict(self.spec), default=str))
         self._token = api_token
         request_limits = dict(request_limits or {})
         self._max_body = int(request_limits.get("max_body_bytes", limits.MAX_BODY_BYTES))
         self._body_timeout = float(request_limits.get("body_timeout_s", limits.BODY_TIMEOUT_S))
         self._bodies = limits.BodyBudget(request_limits.get("max_inflight_bytes", limits.MAX_INFLIGHT_BYTES))
-        # one model thread: batches run in arrival order, and the event loop stays free for I/O
-        self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
         options = dict(stream_options or {})
         shards = options.pop("shards", streams.DEFAULT_SHARDS)
         context = serve.get_replica_context()
@@ -126,28 +123,9 @@ class PishguDeployment:
         self._predict_batch.set_max_batch_size(size)
         self._predict_batch.set_batch_wait_timeout_s(wait / 1000.0)
 
-    async def _on_model_thread(self, work, *args):
-        return await asyncio.get_running_loop().run_in_executor(self._model_thread, work, *args)
-
-    def _outcomes(self, frames: List[Any]) -> List[_Outcome]:
-        n = len(frames)
-        # Each frame checked alone: a bad one gets its own error, the others are still predicted together.
-        try:
-            results = self.predictor.predict_frames(frames, errors="return")
-            return [(None, r, n) if isinstance(r, PishguError) else (r, None, n) for r in results]
-        except Exception:  # noqa: BLE001 - a failure of the combined run, whatever its kind: each frame alone
-            pass
-        outcomes: List[_Outcome] = []
-        for frame in frames:
-            try:
-                outcomes.append((self.predictor.predict(frame), None, n))
-            except Exception as e:  # noqa: BLE001 - answered to its own request (400/422/500/503)
-                outcomes.append((None, e, n))
-        return outcomes
-
     @serve.batch(max_batch_size=DEFAULT_MAX_BATCH_SIZE, batch_wait_timeout_s=DEFAULT_BATCH_WAIT_MS / 1000.0)
-    async def _predict_batch(self, frames: List[Any]) -> List[_Outcome]:
-        return await self._on_model_thread(self._outcomes, frames)
+    async def _predict_batch(self, frames: List[Any]) -> List[Outcome]:
+        return await self._worker.outcomes(frames)
 
     async def predict(self, frame: Any) -> Any:
         """What ``Predictor.predict(frame)`` returns, to float32 rounding: computed in a batch with concurrent
@@ -159,7 +137,7 @@ class PishguDeployment:
 
     async def predict_many(self, frames: Sequence[Any]) -> List[Any]:
         """What ``Predictor.predict_frames(frames)`` returns (one call for all the frames)."""
-        return await self._on_model_thread(self.predictor.predict_frames, list(frames))
+        return await self._worker.predict_frames(list(frames))
 
     async def streams(self, cameras: Mapping[Any, Tuple[float, Mapping[Any, Any]]]) -> Dict[str, Dict[str, Any]]:
         """Per camera, the answer of its server-side stream (see `pishgu_edge.serve_streams`; times and predictions
@@ -206,7 +184,7 @@ class PishguDeployment:
             limits.check_subjects(frames, MAX_SUBJECTS)
             frames = [_as_frame(frame, self.spec.t_in) for frame in frames]
             if many:
-                futures = await self._on_model_thread(self.predictor.predict_frames, frames)
+                futures = await self._worker.predict_frames(frames)
                 return _answer({"model": self.spec.name, "futures": [_to_json(f) for f in futures]})
             result, error, size = await self._predict_batch(frames[0])
             if error is not None:

@@ -45,6 +45,12 @@ class RequestError(InputError):
         self.headers = dict(headers or {})
 
 
+class ServiceUnavailable(PishguError):
+    """The service cannot answer this request now (a part of it was lost and is restarting): 503, retry."""
+
+    status = 503
+
+
 def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
     """object_pairs_hook: a JSON object whose keys repeat, or cannot be encoded as UTF-8, is refused."""
     out: Dict[str, Any] = {}
@@ -161,7 +167,7 @@ def check_token(headers: Mapping[str, str], token: Optional[str]) -> None:
 def error_status(error: BaseException) -> int:
     """HTTP status of a failure: the caller's input 400 (or the RequestError's own), what the model made of it
     422, no memory 503 (retry later, elsewhere), anything else 500."""
-    if isinstance(error, RequestError):
+    if isinstance(error, (RequestError, ServiceUnavailable)):
         return error.status
     if isinstance(error, InputError):
         return 400

@@ -116,14 +116,13 @@ def test_missing_ray_is_a_clear_error():
 
 @pytest.mark.skipif(not HAVE_RAY, reason=NO_RAY)
 def test_batch_handler_fails_only_the_bad_frames(predictor, frames):
-    """The batch method itself (no Ray): a bad frame among good ones fails alone."""
-    from pishgu_edge.serve import PishguDeployment
+    """The batch runner itself (no Ray): a bad frame among good ones fails alone."""
+    from pishgu_edge.serve_worker import ModelWorker
 
-    cls = PishguDeployment.func_or_class
-    replica = cls.__new__(cls)
-    replica.predictor, replica.spec = predictor, predictor.spec
+    worker = ModelWorker.__new__(ModelWorker)
+    worker.predictor = predictor
     batch = [frames[0], np.zeros((3, 5, 2)), {"a": frames[1][0]}, frames[2] * 1000.0, frames[3]]
-    outcomes = cls._outcomes(replica, batch)
+    outcomes = worker.outcomes(batch)
     assert [o[2] for o in outcomes] == [5] * 5
     for k in (0, 2, 4):
         assert outcomes[k][1] is None

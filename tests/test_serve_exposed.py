@@ -131,8 +131,8 @@ def test_body_limits_and_token_check():
 
 def test_one_failing_frame_of_any_kind_fails_alone(predictor):
     """The batch runner: a MemoryError (or any exception) in one frame answers that frame only."""
-    from pishgu_edge.serve import PishguDeployment
     from pishgu_edge.serve_limits import error_status
+    from pishgu_edge.serve_worker import ModelWorker
 
     class Flaky:
         spec = predictor.spec
@@ -147,11 +147,10 @@ def test_one_failing_frame_of_any_kind_fails_alone(predictor):
                 raise KeyError("odd")
             return predictor.predict(frame)
 
-    cls = PishguDeployment.func_or_class
-    replica = cls.__new__(cls)
-    replica.predictor = Flaky()
+    worker = ModelWorker.__new__(ModelWorker)
+    worker.predictor = Flaky()
     frames = synthetic_frames(get_domain("pedestrian"), [2, 3, 4, 5], np.random.default_rng(1))
-    outcomes = cls._outcomes(replica, frames)
+    outcomes = worker.outcomes(frames)
     assert [error_status(e) if e is not None else 200 for _, e, _ in outcomes] == [200, 503, 500, 200]
     np.testing.assert_array_equal(outcomes[3][0], predictor.predict(frames[3]))
 
@@ -335,6 +334,58 @@ def test_streams_over_http_equal_local_streams_and_shard_loss_is_announced(servi
             assert_same_as_local(result, local[camera].update(t, updates[-1][1][camera]))
     answers = handle.streams.remote({"cam-0": (t + 0.4, {"p0": [0.0, 0.0]})}).result(timeout_s=TIMEOUT)
     assert answers["cam-0"]["new_stream"] is False
+
+
+def test_a_lost_model_worker_is_answered_as_json_503_and_comes_back(service, predictor):
+    """kill -9 of the replica's model worker while 6 clients send frames back to back: the requests it held get a
+    JSON 503 with Retry-After from the replica (never a plain-text 500), Ray restarts the worker, and the
+    answers after it are right again."""
+    import ray
+
+    port, _, _ = service
+
+    def worker_pids():  # the GCS's actor table (Ray's state API would need the dashboard)
+        return [a["Pid"] for a in ray._private.state.actors().values()
+                if a["ActorClassName"] == "ModelWorker" and a["State"] == "ALIVE"]
+
+    pids = worker_pids()
+    assert len(pids) == 1  # one replica, one worker
+    pid = pids[0]
+    frame = synthetic_frames(get_domain("pedestrian"), [8], np.random.default_rng(6))[0]
+    body = {"positions": frame.tolist()}
+    seen, stop = [], time.monotonic() + 5.0
+
+    def client():
+        while time.monotonic() < stop:
+            status, answer, headers = call(port, "POST", "/predict", body)
+            seen.append((time.monotonic(), status, answer, headers))
+
+    threads = [threading.Thread(target=client) for _ in range(6)]
+    for thread in threads:
+        thread.start()
+    time.sleep(1.0)
+    os.kill(pid, 9)
+    killed = time.monotonic()
+    for thread in threads:
+        thread.join(TIMEOUT + 10)
+    lost = [(status, answer, headers) for _, status, answer, headers in seen if status != 200]
+    print(f"\n[serve] model worker killed: {len(lost)} of {len(seen)} requests answered 503")
+    assert lost, "no request was in flight when the worker died"
+    for status, answer, headers in lost:
+        assert status == 503 and isinstance(answer, dict) and "model worker" in answer["error"], (status, answer)
+        assert headers.get("retry-after") == "1"
+    for _, status, answer, _ in seen:
+        if status == 200:
+            np.testing.assert_allclose(answer["future"], predictor.predict(frame), rtol=0, atol=1e-5)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # the restarted worker answers again
+        status, answer, _ = call(port, "POST", "/predict", body)
+        if status == 200:
+            break
+        time.sleep(0.2)
+    assert status == 200, answer
+    np.testing.assert_allclose(answer["future"], predictor.predict(frame), rtol=0, atol=1e-5)
+    assert worker_pids() not in ([], [pid]) and max(t for t, *_ in seen) > killed
 
 
 def test_slow_clients_do_not_hold_the_service(service):

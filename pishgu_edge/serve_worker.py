@@ -1,0 +1,90 @@
+"""The model of a `pishgu_edge.serve` replica, run in a Ray actor of its own (`ModelWorker`).
+
+The replica keeps the HTTP side (limits, parsing, answers) and hands each batch to its worker. If the worker
+process dies (killed, out of memory) the requests of that batch get a JSON 503 with ``Retry-After`` from the
+replica, which is still there to answer, where a replica that died itself would leave them Ray's plain-text 500;
+the worker restarts by itself (Ray's actor restarts) for the next batch. The worker is owned by its replica and
+goes with it.
+"""
+from typing import Any, List, Optional, Tuple
+
+from .errors import PishguError
+from .predictor import Predictor
+from .serve_limits import ServiceUnavailable
+
+# One frame's outcome inside a batch: (result, error, batch size); exactly one of result and error is set.
+Outcome = Tuple[Any, Optional[BaseException], int]
+
+
+class ModelWorker:
+    """One `Predictor`; the actor runs its calls one at a time, in arrival order. Failures come back as values,
+    never as Ray's wrapped exceptions (whose text carries a remote traceback)."""
+
+    def __init__(self, model: str, threads: int, max_speed: Optional[float], max_subjects: int) -> None:
+        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=max_subjects)
+
+    def spec(self) -> Any:
+        return self.predictor.spec
+
+    def outcomes(self, frames: List[Any]) -> List[Outcome]:
+        n = len(frames)
+        # Each frame checked alone: a bad one gets its own error, the others are still predicted together.
+        try:
+            results = self.predictor.predict_frames(frames, errors="return")
+            return [(None, r, n) if isinstance(r, PishguError) else (r, None, n) for r in results]
+        except Exception:  # noqa: BLE001 - a failure of the combined run, whatever its kind: each frame alone
+            pass
+        outcomes: List[Outcome] = []
+        for frame in frames:
+            try:
+                outcomes.append((self.predictor.predict(frame), None, n))
+            except Exception as e:  # noqa: BLE001 - answered to its own request (400/422/500/503)
+                outcomes.append((None, e, n))
+        return outcomes
+
+    def predict_frames(self, frames: List[Any]) -> Tuple[Any, Optional[BaseException]]:
+        try:
+            return self.predictor.predict_frames(frames), None
+        except Exception as e:  # noqa: BLE001 - raised again in the replica, as itself
+            return None, e
+
+
+class WorkerLink:
+    """In a replica: its `ModelWorker` actor (on the replica's own node where it can be), and the calls to it.
+    A lost worker raises `ServiceUnavailable` (503) for the calls in flight; Ray restarts it for the next ones."""
+
+    def __init__(self, model: str, threads: int, max_speed: Optional[float], max_subjects: int) -> None:
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
+        # unnamed: a named actor per replica made the Serve controller busy (a quarter of a core here)
+        self._actor = ray.remote(ModelWorker).options(
+            max_restarts=-1, max_task_retries=0, num_cpus=0, max_concurrency=1, scheduling_strategy=here,
+        ).remote(model, threads, max_speed, max_subjects)
+        # the model's card, read by the worker (a model that does not load fails the replica's start here)
+        self.spec = ray.get(self._actor.spec.remote(), timeout=300)
+
+    async def call(self, method: str, *args: Any) -> Any:
+        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
+
+        try:
+            return await getattr(self._actor, method).remote(*args)
+        except (ActorDiedError, ActorUnavailableError, RayActorError) as e:
+            raise ServiceUnavailable(f"the model worker of this replica was lost ({type(e).__name__}); "
+                                     "retry") from None
+
+    async def outcomes(self, frames: List[Any]) -> List[Outcome]:
+        try:
+            return await self.call("outcomes", frames)
+        except ServiceUnavailable as e:
+            return [(None, e, len(frames))] * len(frames)
+
+    async def predict_frames(self, frames: List[Any]) -> List[Any]:
+        result, error = await self.call("predict_frames", frames)
+        if error is not None:
+            raise error
+        return result
+
+
+__all__ = ["ModelWorker", "WorkerLink", "Outcome"]
