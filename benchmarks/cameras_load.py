@@ -96,9 +96,12 @@ def walkers(cameras: int, pedestrians: int, seed: int = 0):
     return start, velocity
 
 
-def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, seconds: float) -> tuple:
-    """Open loop: each gateway posts its cameras' detections every PERIOD s. Returns the summary and, for every
-    20th camera, [(t, detections, answer)] for the check."""
+def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, seconds: float,
+                stagger: bool = False) -> tuple:
+    """Open loop: each gateway posts its cameras' detections every PERIOD s, all at the same instants (the worst
+    case: every camera's update arrives in one burst) or, with `stagger`, gateway g at g / gateways of a period
+    later (independent sites). Returns the summary and, for every 20th camera, [(t, detections, answer)] for the
+    check."""
     start, velocity = walkers(cameras, pedestrians)
     names = [f"cam-{c}" for c in range(cameras)]
     people = [f"p{p}" for p in range(pedestrians)]
@@ -113,7 +116,7 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
         mine = list(range(g, cameras, gateways))
         connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
         for k in range(steps):
-            wait = origin + k * PERIOD - time.perf_counter()
+            wait = origin + (k + (g / gateways if stagger else 0.0)) * PERIOD - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
             else:
@@ -158,7 +161,8 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
         gc.enable()
     ms = np.asarray(latencies) * 1000
     updates = steps * cameras
-    return {"cameras": cameras, "pedestrians": pedestrians, "gateways": gateways, "seconds": seconds,
+    return {"cameras": cameras, "pedestrians": pedestrians, "gateways": gateways, "staggered": stagger,
+            "seconds": seconds,
             "camera_updates_per_s": round(cameras / PERIOD, 1), "requests": len(ms), "late_sends": late[0],
             "p50_ms": round(float(np.percentile(ms, 50)), 1), "p99_ms": round(float(np.percentile(ms, 99)), 1),
             "lost_updates": lost[0], "updates": updates,
@@ -215,9 +219,12 @@ def main(argv=None) -> int:
     parser.add_argument("--cameras", type=int, default=1000)
     parser.add_argument("--pedestrians", type=int, default=10)
     parser.add_argument("--gateways", type=int, default=4)
+    parser.add_argument("--stagger", action="store_true",
+                        help="gateways send a fraction of a period apart (default: all at once, one burst)")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--phase-seconds", type=float, default=8.0)
     parser.add_argument("--replicas", type=int, default=2)
+    parser.add_argument("--shards", type=int, help="camera stream shards (default: one per replica)")
     parser.add_argument("--clients", type=int, default=32)
     parser.add_argument("--num-cpus", type=int, default=2)
     parser.add_argument("--json", type=Path, metavar="PATH")
@@ -248,14 +255,14 @@ def main(argv=None) -> int:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     res = {"model": args.model, "cpu": cpu_model(), "ray": ray.__version__, "num_cpus": args.num_cpus,
-           "replicas": args.replicas, "clients": args.clients,
+           "replicas": args.replicas, "shards": args.shards or args.replicas, "clients": args.clients,
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                     cwd=ROOT).stdout.strip()}
     try:
         serve.start(http_options={"host": "127.0.0.1", "port": port, "request_timeout_s": 30})
         serve.run(NoOp.options(num_replicas=args.replicas, ray_actor_options={"num_cpus": 0.25}).bind(),
                   name="noop", route_prefix="/noop")
-        serve.run(build(args.model, replicas=args.replicas, num_cpus=0.25, stream_shards=args.replicas,
+        serve.run(build(args.model, replicas=args.replicas, num_cpus=0.25, stream_shards=args.shards or args.replicas,
                         max_ongoing_requests=128), name="pishgu", route_prefix="/")
         spec = Predictor(args.model).spec
         frames = synthetic_frames(get_domain(spec.domain), [8] * 64, np.random.default_rng(0))
@@ -272,7 +279,7 @@ def main(argv=None) -> int:
                                             / res["predict_one_frame"]["requests_per_s"], 1)
         print(json.dumps(res, indent=1), file=sys.stderr)
         before, t0 = cpu_seconds(), time.perf_counter()
-        summary, kept = camera_load(port, args.cameras, args.pedestrians, args.gateways, args.seconds)
+        summary, kept = camera_load(port, args.cameras, args.pedestrians, args.gateways, args.seconds, args.stagger)
         after, wall = cpu_seconds(), time.perf_counter() - t0
         # cores busy per kind of process during the camera phase: where a 2-core budget goes
         summary["cores_used"] = {k: round((after[k] - before.get(k, 0.0)) / wall, 2) for k in sorted(after)

@@ -19,6 +19,7 @@ import numpy as np
 from .checks import check_ids, check_number, check_stream_options, check_xy, detections_to_arrays
 from .errors import InputError, ModelError, show
 from .history_fit import fit_correction
+from .speed_gate import implausible
 from .stream_group import UpdateSteps, run_update
 from .stream_result import StreamResult, retimed
 from .track_state import KEPT_DETECTIONS, NO_SAMPLE, TrackSlots, pad_short
@@ -195,34 +196,6 @@ class TrackStream:
             result = retimed(self._state, t, u, K, self.fps, self.t_out, self.max_gap * self.fps, _SNAP)
         return result.with_restarted(restarted) if restarted else result
 
-    def _implausible(self, C: np.ndarray, lu: np.ndarray, P: np.ndarray, u: float, K: int,
-                     fit: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
-        """Per continuing track (slots C, last detections at grid units lu, new positions P): whether its
-        new grid samples would step farther than max_speed / fps (from its previous sample, or along the
-        segment from its previous detection), and the step it implies (NaN where nothing was measured)."""
-        out = np.zeros(C.size, dtype=bool)
-        step = np.full(C.size, np.nan)
-        ncross = K - np.floor(lu).astype(np.int64)
-        idx = np.flatnonzero(ncross > 0)  # no new sample yet: checked when the grid is crossed
-        if not idx.size:
-            return out, step
-        C, lu, P, nc = C[idx], lu[idx], P[idx], ncross[idx]
-        lp = self._state.last_p[C]
-        denom = u - lu  # > 0: a grid point lies in (lu, u]
-        seg = np.sqrt(np.square(P - lp).sum(1)) / denom  # distance per grid step along the segment
-        bad = (nc >= 2) & (seg > self._max_step)
-        first = lp + ((K - nc + 1 - lu) / denom)[:, None] * (P - lp)  # the first new sample
-        if fit is not None:  # the sample as _ingest will write it (`fit`: its corrections, 0 across gaps)
-            first += fit[idx]
-        prev_k = K - nc
-        has_prev = (self._state.hlen[C] > 0) & (self._state.last_k[C] == prev_k)
-        link = np.sqrt(np.square(first - self._state.hist[C, prev_k % self.t_in]).sum(1))
-        bad |= has_prev & (link > self._max_step)
-        out[idx] = bad
-        measured = has_prev | (nc >= 2)
-        step[idx[measured]] = np.maximum(np.where(has_prev, link, 0.0), np.where(nc >= 2, seg, 0.0))[measured]
-        return out, step
-
     def _ingest(self, S: np.ndarray, P: np.ndarray, u: float, K: int, on_grid: bool,
                 new_pos: List[int]) -> Tuple[np.ndarray, int, np.ndarray]:
         """Add detections P of slots S; returns the positions (in S) of the tracks the speed gate restarted,
@@ -240,7 +213,8 @@ class TrackStream:
             self._state.jumped[S[fresh]] = False  # new or after a long gap: a fresh start
             cont = np.flatnonzero(~fresh)
             if cont.size:
-                bad, steps = self._implausible(S[cont], lu[cont], P[cont], u, K, None if fit is None else fit[cont])
+                bad, steps = implausible(self._state, S[cont], lu[cont], P[cont], u, K,
+                                         None if fit is None else fit[cont], self._max_step)
                 jumped = cont[bad]
                 fresh[jumped] = True
                 seen = ~np.isnan(steps)

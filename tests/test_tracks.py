@@ -253,6 +253,36 @@ def test_history_fit_averages_camera_jitter_and_keeps_grid_detections():
     np.testing.assert_array_equal(stream.history("a")[1], grid[-T_IN:])
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_speed_gate_one_crossing_path_equals_the_general_one(seed):
+    """The gate's path for a frame where every track crosses exactly one grid point gives the same bits as the
+    general path (forced here by one more track that crosses none, whose own answer is 'nothing measured')."""
+    from pishgu_edge.speed_gate import implausible
+    from pishgu_edge.track_state import TrackSlots
+
+    rng = np.random.default_rng(seed)
+    n, K = 40, 17
+    state = TrackSlots(T_IN, T_OUT, False, 64)
+    state.grow(n + 1)
+    state.last_p[:] = rng.normal(0, 5, (n + 1, 2))
+    state.hist[:] = rng.normal(0, 5, (n + 1, T_IN, 2))
+    state.hlen[:] = rng.integers(0, 3, n + 1)
+    state.last_k[:] = K - 1 - rng.integers(0, 2, n + 1)
+    u = K + rng.uniform(0, 0.9)
+    lu = K - rng.uniform(0.01, 0.99, n + 1)
+    lu[n] = K + 0.5 * (u - K)  # the extra track: its last detection lies between K and u, no grid point since
+    P = state.last_p + rng.normal(0, 1.5, (n + 1, 2))
+    fit = rng.normal(0, 0.05, (n + 1, 2))
+    C = np.arange(n + 1)
+    for f in (None, fit):
+        fast = implausible(state, C[:n], lu[:n], P[:n], u, K, None if f is None else f[:n].copy(), 1.0)
+        general = implausible(state, C, lu, P, u, K, None if f is None else f.copy(), 1.0)
+        np.testing.assert_array_equal(fast[0], general[0][:n])
+        np.testing.assert_array_equal(fast[1], general[1][:n])
+        assert not general[0][n] and np.isnan(general[1][n])
+        assert fast[0].any() and not fast[0].all() and np.isnan(fast[1]).any()  # both outcomes exercised
+
+
 def test_fit_span_is_checked():
     for bad in (-0.1, 2.5 / FPS, math.nan, "1"):
         with pytest.raises(InputError, match="fit_span"):
