@@ -9,7 +9,8 @@ The rule, exactly: distances are compared as float64 squared distances ``dx * dx
 float64 positions; a subject's list holds the K smallest (squared distance, index) pairs among the
 others of its frame with squared distance < R * R, so of equally distant subjects the lower index
 comes first (subjects at one spot included). Small frames compare all pairs (in float32 after centring
-the frame in float64, redone in float64 where float32 could decide wrongly); larger inputs query a
+the frame in float64, redone in float64 where float32 could decide wrongly), many small frames all pairs within
+each frame (in float64, a block of frames x FRAME_MAX x FRAME_MAX at most); larger inputs query a
 k-d tree (scipy's cKDTree) of the distinct positions, so time and memory grow as n K for any input:
 co-located subjects, grids and dense crowds alike, never n x n.
 """
@@ -20,6 +21,7 @@ import numpy as np
 from .errors import InputError
 
 DENSE_MAX = 256  # up to this many subjects all pairs are cheaper than the tree
+FRAME_MAX = 32  # many frames of at most this many subjects (camera frames predicted together): all pairs per frame
 _NO_KEY = np.int32(np.iinfo(np.int32).max)  # the sort key of a pair that is not a candidate
 _KEY_INDEX_LIMIT = 256  # the dense path's sort keys hold a neighbour's index in their low 8 bits
 _CHUNK = 8192  # spots the tree path queries at once
@@ -68,6 +70,29 @@ def _dense_lists(xy: np.ndarray, frame: Optional[np.ndarray], r2: float, k: int,
         candidates = np.flatnonzero(~far[i])
         exact = np.square(xy[candidates] - xy[i]).sum(-1)
         out[i] = candidates[np.lexsort((candidates, exact))[:k]]  # ties: the lower index
+
+
+def _frame_lists(xy: np.ndarray, frame: np.ndarray, r2: float, k: int, out: np.ndarray) -> None:
+    """All pairs within each frame, the frames side by side in one (frames, m, m) block of float64 squared
+    distances (m the largest frame, at most FRAME_MAX: n m work and memory); each row sorted by (distance, index)."""
+    n = len(xy)
+    order = np.argsort(frame, kind="stable")  # grouped by frame, by index within each
+    grouped = frame[order]
+    starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
+    sizes = np.diff(np.r_[starts, n])
+    m = int(sizes.max())
+    members = np.full((len(starts), m), -1, np.int64)  # each frame's subjects, by index, -1 padded
+    members[np.repeat(np.arange(len(starts)), sizes), np.arange(n) - np.repeat(starts, sizes)] = order
+    valid = members >= 0
+    p = xy[np.maximum(members, 0)]  # (frames, m, 2)
+    diff = p[:, :, None, :] - p[:, None, :, :]
+    d2 = np.square(diff).sum(-1)  # the rule's float64 dx * dx + dy * dy
+    d2[~(valid[:, :, None] & valid[:, None, :]) | (d2 >= r2) | np.eye(m, dtype=bool)] = np.inf
+    width = min(k, m)
+    by = np.argsort(d2, axis=2, kind="stable")[:, :, :width]  # ties: the lower slot, i.e. the lower index
+    near = np.take_along_axis(np.broadcast_to(members[:, None, :], d2.shape), by, 2)
+    near[np.isinf(np.take_along_axis(d2, by, 2))] = -1
+    out[members[valid], :width] = near[valid]
 
 
 def _spots(xy: np.ndarray, frame: Optional[np.ndarray], width: int):
@@ -198,6 +223,8 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
     # all pairs of the frame, unless it is several frames whose own pairs are far fewer (predict_frames)
     if n <= min(DENSE_MAX, _KEY_INDEX_LIMIT) and (sizes is None or 2 * int(np.square(sizes).sum()) > n * n):
         _dense_lists(xy, frame, float(radius) ** 2, k, out)
+    elif sizes is not None and int(sizes.max()) <= FRAME_MAX:
+        _frame_lists(xy, frame, float(radius) ** 2, k, out)
     else:
         _tree_lists(xy, frame, float(radius), k, out)
     return out

@@ -20,18 +20,19 @@ def as_sets(lists):
     return [set(row[row >= 0].tolist()) for row in lists]
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=90, deadline=None)
 @given(n=st.integers(0, 60), k=st.integers(1, 12), radius=st.floats(0.5, 20), frames=st.integers(1, 4),
-       seed=st.integers(0, 2**16), grid=st.booleans())
-def test_lists_are_the_k_nearest_within_the_radius(n, k, radius, frames, seed, grid):
+       seed=st.integers(0, 2**16), path=st.sampled_from(["dense", "frames", "tree"]))
+def test_lists_are_the_k_nearest_within_the_radius(n, k, radius, frames, seed, path):
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-30, 30, (n, 2)).round(1)  # rounding makes exact distance ties common
     frame = rng.integers(0, frames, n)
-    saved, nb.DENSE_MAX = nb.DENSE_MAX, (-1 if grid else 10**9)
+    saved = nb.DENSE_MAX, nb.FRAME_MAX
+    nb.DENSE_MAX, nb.FRAME_MAX = {"dense": (10**9, 0), "frames": (-1, 10**9), "tree": (-1, 0)}[path]
     try:
         got = neighbour_lists(xy, radius, k, frame)
     finally:
-        nb.DENSE_MAX = saved
+        nb.DENSE_MAX, nb.FRAME_MAX = saved
     assert got.shape == (n, k) and got.dtype == np.int64
     want = brute_force(xy, radius, k, frame)
     for i, (row, ref) in enumerate(zip(as_sets(got), want)):
@@ -46,11 +47,11 @@ def test_many_small_frames_take_all_pairs_within_each_and_agree_with_the_grid(mo
     rng = np.random.default_rng(1)
     frame = np.repeat(np.arange(80), rng.integers(1, 12, 80))  # predict_frames: many small frames
     xy = rng.uniform(0, 8, (len(frame), 2)).round(1)  # frames overlap in space: only the index separates them
-    got = neighbour_lists(xy, 3.0, 4, frame)  # n > DENSE_MAX, every frame <= DENSE_MAX: the frame-pairs path
+    got = neighbour_lists(xy, 3.0, 4, frame)  # n > DENSE_MAX, every frame <= FRAME_MAX: all pairs per frame
     for i, (row, ref) in enumerate(zip(as_sets(got), brute_force(xy, 3.0, 4, frame))):
         d = np.linalg.norm(xy - xy[i], axis=1)
         assert sorted(d[list(row)].round(9)) == sorted(d[list(ref)].round(9))
-    monkeypatch.setattr(nb, "DENSE_MAX", 0)  # the cell grid: the same distances
+    monkeypatch.setattr(nb, "FRAME_MAX", 0)  # the k-d tree: the same distances
     grid = neighbour_lists(xy, 3.0, 4, frame)
     for i, (a, b) in enumerate(zip(as_sets(got), as_sets(grid))):
         d = np.linalg.norm(xy - xy[i], axis=1)
