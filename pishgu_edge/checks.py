@@ -196,7 +196,7 @@ def holds_bool(value: Any) -> bool:
 
     One level of nesting at a time, the element types collected by C-level `map`, so that a stream update's
     hundreds of (x, y) pairs cost a few microseconds, not a Python call per number."""
-    level = [value]
+    level = list(value) if type(value) in (list, tuple) else [value]  # a list itself is no bool: its items
     while level:
         types = set(map(type, level))
         if types & _BOOLS:
