@@ -22,6 +22,7 @@ from .errors import InputError
 
 DENSE_MAX = 256  # up to this many subjects all pairs are cheaper than the tree
 FRAME_MAX = 32  # many frames of at most this many subjects (camera frames predicted together): all pairs per frame
+_BLOCK_PAIRS = 1 << 18  # pairs of the per-frame path computed at once
 _NO_KEY = np.int32(np.iinfo(np.int32).max)  # the sort key of a pair that is not a candidate
 _KEY_INDEX_LIMIT = 256  # the dense path's sort keys hold a neighbour's index in their low 8 bits
 _CHUNK = 8192  # spots the tree path queries at once
@@ -73,26 +74,35 @@ def _dense_lists(xy: np.ndarray, frame: Optional[np.ndarray], r2: float, k: int,
 
 
 def _frame_lists(xy: np.ndarray, frame: np.ndarray, r2: float, k: int, out: np.ndarray) -> None:
-    """All pairs within each frame, the frames side by side in one (frames, m, m) block of float64 squared
-    distances (m the largest frame, at most FRAME_MAX: n m work and memory); each row sorted by (distance, index)."""
+    """All pairs within each frame, in float64. Frames are grouped by size class (up to 2, 4, ..., FRAME_MAX
+    subjects: a frame's pairs are padded at most 4x) and laid side by side in blocks of (frames, m, m) squared
+    distances of at most _BLOCK_PAIRS pairs; each row sorted by (distance, index)."""
     n = len(xy)
     order = np.argsort(frame, kind="stable")  # grouped by frame, by index within each
     grouped = frame[order]
     starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
     sizes = np.diff(np.r_[starts, n])
-    m = int(sizes.max())
-    members = np.full((len(starts), m), -1, np.int64)  # each frame's subjects, by index, -1 padded
-    members[np.repeat(np.arange(len(starts)), sizes), np.arange(n) - np.repeat(starts, sizes)] = order
-    valid = members >= 0
-    p = xy[np.maximum(members, 0)]  # (frames, m, 2)
-    diff = p[:, :, None, :] - p[:, None, :, :]
-    d2 = np.square(diff).sum(-1)  # the rule's float64 dx * dx + dy * dy
-    d2[~(valid[:, :, None] & valid[:, None, :]) | (d2 >= r2) | np.eye(m, dtype=bool)] = np.inf
-    width = min(k, m)
-    by = np.argsort(d2, axis=2, kind="stable")[:, :, :width]  # ties: the lower slot, i.e. the lower index
-    near = np.take_along_axis(np.broadcast_to(members[:, None, :], d2.shape), by, 2)
-    near[np.isinf(np.take_along_axis(d2, by, 2))] = -1
-    out[members[valid], :width] = near[valid]
+    size_class = np.ceil(np.log2(np.maximum(sizes, 2))).astype(np.int64)
+    for c in np.unique(size_class).tolist():
+        frames = np.flatnonzero(size_class == c)
+        m = int(sizes[frames].max())
+        members = np.full((len(frames), m), -1, np.int64)  # each frame's subjects, by index, -1 padded
+        count = sizes[frames]
+        rows = np.repeat(np.arange(len(frames)), count)
+        slot = np.arange(len(rows)) - np.repeat(np.cumsum(count) - count, count)
+        members[rows, slot] = order[np.repeat(starts[frames], count) + slot]
+        width, outside = min(k, m), ~np.eye(m, dtype=bool)
+        step = max(1, _BLOCK_PAIRS // (m * m))
+        for first in range(0, len(frames), step):
+            block = members[first:first + step]
+            valid = block >= 0
+            p = xy[np.maximum(block, 0)]  # (frames, m, 2)
+            d2 = np.square(p[:, :, None, :] - p[:, None, :, :]).sum(-1)  # the rule's float64 dx * dx + dy * dy
+            d2[~(valid[:, :, None] & valid[:, None, :] & outside) | (d2 >= r2)] = np.inf
+            by = np.argsort(d2, axis=2, kind="stable")[:, :, :width]  # ties: the lower slot, i.e. the lower index
+            near = np.take_along_axis(np.broadcast_to(block[:, None, :], d2.shape), by, 2)
+            near[np.isinf(np.take_along_axis(d2, by, 2))] = -1
+            out[block[valid], :width] = near[valid]
 
 
 def _spots(xy: np.ndarray, frame: Optional[np.ndarray], width: int):
@@ -219,7 +229,7 @@ def neighbour_lists(last_xy, radius: float, k: int, frame_index: Optional[np.nda
     if not np.isfinite(xy).all():
         raise InputError("neighbour positions must be finite numbers")
     frame = None if frame_index is None else np.asarray(frame_index, np.int64).reshape(n)
-    sizes = None if frame is None else np.bincount(frame - frame.min())
+    sizes = None if frame is None else np.unique(frame, return_counts=True)[1]  # (any ids: not bincount's range)
     # all pairs of the frame, unless it is several frames whose own pairs are far fewer (predict_frames)
     if n <= min(DENSE_MAX, _KEY_INDEX_LIMIT) and (sizes is None or 2 * int(np.square(sizes).sum()) > n * n):
         _dense_lists(xy, frame, float(radius) ** 2, k, out)

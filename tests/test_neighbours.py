@@ -58,6 +58,27 @@ def test_many_small_frames_take_all_pairs_within_each_and_agree_with_the_grid(mo
         assert sorted(d[list(a)].round(9)) == sorted(d[list(b)].round(9))
 
 
+def test_per_frame_path_in_blocks_with_any_frame_ids_and_sizes(monkeypatch):
+    """The per-frame path split into blocks of a few frames gives the brute-force distances; frame ids may be any
+    integers (not a bincount range); frames of very unequal sizes are padded by size class, not to the largest."""
+    rng = np.random.default_rng(3)
+    sizes = rng.integers(2, 9, 60)
+    frame = np.repeat(rng.choice(10**15, 60, replace=False), sizes)  # huge, sparse ids
+    xy = rng.uniform(0, 6, (len(frame), 2)).round(1)
+    calls = []
+    monkeypatch.setattr(nb, "_BLOCK_PAIRS", 100)  # a few frames a block
+    real = nb._frame_lists
+    monkeypatch.setattr(nb, "_frame_lists", lambda *a: calls.append(1) or real(*a))
+    got = neighbour_lists(xy, 2.5, 3, frame)
+    assert calls
+    for i, (row, ref) in enumerate(zip(as_sets(got), brute_force(xy, 2.5, 3, frame))):
+        d = np.linalg.norm(xy - xy[i], axis=1)
+        assert sorted(d[list(row)].round(9)) == sorted(d[list(ref)].round(9))
+    skewed = np.r_[np.zeros(30, np.int64), np.arange(1, 400)]  # one frame of 30, 399 of one subject: no padding
+    xy = rng.uniform(0, 6, (len(skewed), 2))  # of the small ones to 30 (frames go by size class)
+    assert as_sets(neighbour_lists(xy, 2.5, 3, skewed)) == brute_force(xy, 2.5, 3, skewed)
+
+
 def test_grid_and_dense_agree_on_a_large_frame(monkeypatch):
     rng = np.random.default_rng(0)
     xy = rng.uniform(0, 120, (700, 2))
