@@ -8,7 +8,7 @@ goes with it.
 """
 from typing import Any, List, Optional, Tuple
 
-from .errors import PishguError
+from .errors import ModelError, PishguError
 from .predictor import Predictor
 from .serve_limits import ServiceUnavailable
 
@@ -21,10 +21,14 @@ class ModelWorker:
     never as Ray's wrapped exceptions (whose text carries a remote traceback)."""
 
     def __init__(self, model: str, threads: int, max_speed: Optional[float], max_subjects: int) -> None:
-        self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=max_subjects)
+        try:  # kept, not raised: Ray would hand the replica a traceback instead of the Predictor's message
+            self.predictor, self.error = Predictor(model, threads=threads, max_speed=max_speed,
+                                                   max_subjects=max_subjects), None
+        except Exception as e:  # noqa: BLE001 - ModelError for a bad file, MemoryError, ...
+            self.predictor, self.error = None, e
 
-    def spec(self) -> Any:
-        return self.predictor.spec
+    def spec(self) -> Tuple[Any, Optional[BaseException]]:
+        return (None, self.error) if self.predictor is None else (self.predictor.spec, None)
 
     def outcomes(self, frames: List[Any]) -> List[Outcome]:
         n = len(frames)
@@ -62,8 +66,12 @@ class WorkerLink:
         self._actor = ray.remote(ModelWorker).options(
             max_restarts=-1, max_task_retries=0, num_cpus=0, max_concurrency=1, scheduling_strategy=here,
         ).remote(model, threads, max_speed, max_subjects)
-        # the model's card, read by the worker (a model that does not load fails the replica's start here)
-        self.spec = ray.get(self._actor.spec.remote(), timeout=300)
+        # the model's card, read by the worker: a model that does not load fails the replica's start here, saying why
+        self.spec, error = ray.get(self._actor.spec.remote(), timeout=300)
+        if error is not None:
+            ray.kill(self._actor, no_restart=True)
+            raise error if isinstance(error, PishguError) else ModelError(
+                f"the model worker could not load {model!r}: {type(error).__name__}: {str(error)[:300]}")
 
     async def call(self, method: str, *args: Any) -> Any:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError

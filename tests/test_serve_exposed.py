@@ -388,6 +388,16 @@ def test_a_lost_model_worker_is_answered_as_json_503_and_comes_back(service, pre
     assert worker_pids() not in ([], [pid]) and max(t for t, *_ in seen) > killed
 
 
+def test_a_model_the_worker_cannot_load_is_a_clear_error(service, tmp_path):
+    from pishgu_edge.errors import ModelError
+    from pishgu_edge.serve_worker import WorkerLink
+
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not an onnx model")
+    with pytest.raises(ModelError, match="broken.onnx.* is not a loadable ONNX model"):
+        WorkerLink(str(broken), 1, None, 100)
+
+
 def test_slow_clients_do_not_hold_the_service(service):
     """20 clients announce 100 kB bodies and trickle a byte every 0.5 s while 8 clients send frames back to back
     for 6 s: the slow ones get 408 after the 2 s body deadline, the others' p99 stays well under 1 s."""
