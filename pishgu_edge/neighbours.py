@@ -9,8 +9,8 @@ The rule, exactly: distances are compared as float64 squared distances ``dx * dx
 float64 positions; a subject's list holds the K smallest (squared distance, index) pairs among the
 others of its frame with squared distance < R * R, so of equally distant subjects the lower index
 comes first (subjects at one spot included). Small frames compare all pairs (in float32 after centring
-the frame in float64, redone in float64 where float32 could decide wrongly), many small frames all pairs within
-each frame (in float64, a block of frames x FRAME_MAX x FRAME_MAX at most); larger inputs query a
+the frame in float64, redone in float64 where float32 could decide wrongly), many frames of at most FRAME_MAX
+subjects all pairs within each frame (in float64, frames of like size side by side); larger inputs query a
 k-d tree (scipy's cKDTree) of the distinct positions, so time and memory grow as n K for any input:
 co-located subjects, grids and dense crowds alike, never n x n.
 """

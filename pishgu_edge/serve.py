@@ -64,7 +64,6 @@ RETRY_AFTER_S = 1.0
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
 
-
 def _as_frame(frame: Any, t_in: int) -> Any:
     return np.zeros((0, t_in, 2)) if isinstance(frame, list) and not frame else frame
 
