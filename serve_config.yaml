@@ -6,6 +6,9 @@
 # Security (docs/serving.md): start every node with Ray's token authentication (RAY_AUTH_MODE=token and the
 # same RAY_AUTH_TOKEN, or RAY_AUTH_TOKEN_PATH, on `ray start` of head and workers); set PISHGU_API_TOKEN on the
 # nodes (or runtime_env env_vars from a secret) to require a bearer token; terminate TLS in front of port 8000.
+# Also on every node's `ray start`: RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH=pishgu_edge.serve_proxy:proxy_middlewares
+# (at most PISHGU_MAX_REQUESTS_PER_CLIENT requests in flight per client address, default 32, and JSON for Ray's own
+# error answers; behind a reverse proxy set PISHGU_CLIENT_HEADER=X-Forwarded-For).
 proxy_location: EveryNode  # one HTTP proxy per node; put a load balancer in front of them
 http_options:
   host: 0.0.0.0             # a cluster's proxies must be reachable from the load balancer; firewall the rest

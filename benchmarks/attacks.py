@@ -87,8 +87,14 @@ class Tally:
         return out
 
 
-def post_loop(port: int, body: bytes, stop: threading.Event, tally: Tally, pace: float = 0.0) -> None:
-    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+def post_loop(port: int, body: bytes, stop: threading.Event, tally: Tally, pace: float = 0.0,
+              source: str = "127.0.0.1") -> None:
+    """Back-to-back POSTs (every `pace` s at most) from the loopback address `source` (127.0.0.0/8 is all ours:
+    another address stands for another host)."""
+    def connect() -> http.client.HTTPConnection:
+        return http.client.HTTPConnection("127.0.0.1", port, timeout=60, source_address=(source, 0))
+
+    connection = connect()
     while not stop.is_set():
         t0 = time.perf_counter()
         try:
@@ -96,7 +102,7 @@ def post_loop(port: int, body: bytes, stop: threading.Event, tally: Tally, pace:
         except (OSError, http.client.HTTPException) as e:
             status, is_json = f"connection error ({type(e).__name__})", True
             connection.close()
-            connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            connection = connect()
         elapsed = time.perf_counter() - t0
         tally.add(status, elapsed, is_json)
         if pace:
@@ -202,7 +208,8 @@ def frame_body(subjects: int) -> bytes:
     return json.dumps({"positions": np.round(walk, 2).tolist()}).encode()
 
 
-def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_clients: int) -> dict:
+def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_clients: int,
+              flood_from: str = "127.0.0.2") -> dict:
     stop = threading.Event()
     normal, attackers = Tally(), Tally()
     threads = [threading.Thread(target=post_loop, args=(port, normal_body, stop, normal, PACE_S), daemon=True)
@@ -226,7 +233,7 @@ def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_c
     flood = None
     if name == "many_connections":  # in a process of its own: 500 threads here would starve the normal clients' GIL
         flood = subprocess.Popen([sys.executable, __file__, "--flood", str(port), str(seconds),
-                                  TOKEN_HEADER["Authorization"]], stdout=subprocess.PIPE, text=True)
+                                  TOKEN_HEADER["Authorization"], flood_from], stdout=subprocess.PIPE, text=True)
     for thread in threads:
         thread.start()
     if name == "kill_replica":
@@ -252,11 +259,12 @@ PHASES = ("none", "slow_clients", "huge_body", "huge_frame", "largest_allowed_fr
           "many_connections", "kill_replica")
 
 
-def flood(port: int, seconds: float, authorization: str, connections: int = 500) -> None:
-    """The many-connections attack, run as its own process: prints the attackers' tally as JSON."""
+def flood(port: int, seconds: float, authorization: str, source: str, connections: int = 500) -> None:
+    """The many-connections attack, run as its own process from address `source`: prints the attackers' tally
+    as JSON."""
     TOKEN_HEADER["Authorization"] = authorization
     stop, tally = threading.Event(), Tally()
-    threads = [threading.Thread(target=post_loop, args=(port, frame_body(8), stop, tally), daemon=True)
+    threads = [threading.Thread(target=post_loop, args=(port, frame_body(8), stop, tally, 0.0, source), daemon=True)
                for _ in range(connections)]
     for thread in threads:
         thread.start()
@@ -270,7 +278,7 @@ def flood(port: int, seconds: float, authorization: str, connections: int = 500)
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--flood"]:
-        flood(int(argv[1]), float(argv[2]), argv[3])
+        flood(int(argv[1]), float(argv[2]), argv[3], argv[4])
         return 0
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0)
@@ -278,6 +286,9 @@ def main(argv=None) -> int:
     parser.add_argument("--phases", nargs="+", choices=PHASES, default=list(PHASES))
     parser.add_argument("--max-ongoing", type=int, help="the deployment's max_ongoing_requests (default: build's)")
     parser.add_argument("--max-queued", type=int, help="the deployment's max_queued_requests (default: build's)")
+    parser.add_argument("--flood-from", default="127.0.0.2", metavar="ADDRESS",
+                        help="loopback address of the 500 connections (default 127.0.0.2: another host than the "
+                             "normal clients' 127.0.0.1; give 127.0.0.1 for a flood the service cannot tell apart)")
     parser.add_argument("--json", type=Path, metavar="PATH")
     args = parser.parse_args(argv)
     if not (2 <= args.seconds <= 60 and 1 <= args.normal_clients <= 32):
@@ -298,7 +309,7 @@ def main(argv=None) -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    res = {"cpu": cpu_model(), "ray": ray.__version__, "seconds": args.seconds,
+    res = {"cpu": cpu_model(), "ray": ray.__version__, "seconds": args.seconds, "flood_from": args.flood_from,
            "normal_clients": args.normal_clients, "pace_ms": PACE_S * 1000,
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                     cwd=ROOT).stdout.strip(), "phases": {}}
@@ -312,7 +323,7 @@ def main(argv=None) -> int:
                   route_prefix="/")
         time.sleep(2)
         for name in args.phases:
-            row = run_phase(name, port, args.seconds, normal_body, args.normal_clients)
+            row = run_phase(name, port, args.seconds, normal_body, args.normal_clients, args.flood_from)
             res["phases"][name] = row
             print(name, json.dumps(row), flush=True)
             time.sleep(3)  # let a killed replica come back and queues drain before the next phase

@@ -109,54 +109,76 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
     kept = {c: [] for c in range(0, cameras, 20)}
     lock = threading.Lock()
     steps = int(seconds / PERIOD)
-    origin = time.perf_counter() + 1.0
 
-    def gateway(g: int) -> None:
-        cpu0 = time.thread_time()
+    def bodies(g: int) -> list:
+        """Gateway g's requests, built before the phase: real gateways run on their own machines, so their JSON
+        work must not take this host's cores from the service under test."""
         mine = list(range(g, cameras, gateways))
-        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        out = []
         for k in range(steps):
+            t = 1000.0 + k * PERIOD
+            xy = start[mine] + velocity[mine] * (k * PERIOD)
+            detections = {names[c]: dict(zip(people, xy[i])) for i, c in enumerate(mine)}  # rows: numpy (2,)
+            body = json_dumps({"cameras": {c: {"time": t, "detections": d} for c, d in detections.items()}})
+            out.append((t, mine, detections, body))
+        return out
+
+    def gateway(g: int, requests: list, answers: list) -> None:
+        cpu0 = time.thread_time()
+        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        for k, (_, _, _, body) in enumerate(requests):
             wait = origin + (k + (g / gateways if stagger else 0.0)) * PERIOD - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
             else:
                 with lock:
                     late[0] += 1
-            t = 1000.0 + k * PERIOD
-            xy = start[mine] + velocity[mine] * (k * PERIOD)
-            detections = {names[c]: dict(zip(people, xy[i])) for i, c in enumerate(mine)}  # rows: numpy (2,)
-            body = json_dumps({"cameras": {c: {"time": t, "detections": d} for c, d in detections.items()}})
             t0 = time.perf_counter()
             try:
                 connection.request("POST", "/streams", body, {"Content-Type": "application/json"})
                 response = connection.getresponse()
                 raw = response.read()
-                answers = json_loads(raw)["cameras"] if response.status == 200 else {}
-            except (OSError, http.client.HTTPException, ValueError, KeyError):
+                answers.append(raw if response.status == 200 else None)
+            except (OSError, http.client.HTTPException):
                 connection.close()
                 connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-                answers = {}
+                answers.append(None)
             latency = time.perf_counter() - t0
-            bad = sum(1 for c in mine if "error" in answers.get(names[c], {"error": "missing"}))
             with lock:
                 latencies.append(latency)
-                lost[0] += bad
-                for c in mine:
-                    if c in kept:
-                        kept[c].append((t, detections[names[c]], answers.get(names[c])))
         connection.close()
         with lock:
             thread_cpu[0] += time.thread_time() - cpu0
 
-    threads = [threading.Thread(target=gateway, args=(g,), daemon=True) for g in range(gateways)]
-    # The answers kept for the check grow to a million Python objects, which every full collection walks:
-    # with the collector on, the gateways spend more CPU in it than in parsing (a bounded run makes no cycles)
+    def tally(requests: list, answers: list) -> None:
+        """After the phase: each answer parsed, lost cameras counted, every 20th camera kept for the check."""
+        for (t, mine, detections, _), raw in zip(requests, answers):
+            try:
+                cameras_answered = json_loads(raw)["cameras"] if raw is not None else {}
+            except (ValueError, KeyError):
+                cameras_answered = {}
+            lost[0] += sum(1 for c in mine if "error" in cameras_answered.get(names[c], {"error": "missing"}))
+            for c in mine:
+                if c in kept:
+                    kept[c].append((t, detections[names[c]], cameras_answered.get(names[c])))
+
+    requests = [bodies(g) for g in range(gateways)]
+    answers: list = [[] for _ in range(gateways)]
+    origin = time.perf_counter() + 1.0
+    threads = [threading.Thread(target=gateway, args=(g, requests[g], answers[g]), daemon=True)
+               for g in range(gateways)]
+    # The bodies built above are a million Python objects, which every full collection walks: with the
+    # collector on, the gateways would spend more CPU in it than in sending (a bounded run makes no cycles)
     gc.disable()
     try:
+        before, t0 = cpu_seconds(), time.perf_counter()
         for thread in threads:
             thread.start()
         for thread in threads:
             thread.join(seconds + 120)
+        after, wall = cpu_seconds(), time.perf_counter() - t0
+        for g in range(gateways):
+            tally(requests[g], answers[g])
     finally:
         gc.enable()
     ms = np.asarray(latencies) * 1000
@@ -166,7 +188,10 @@ def camera_load(port: int, cameras: int, pedestrians: int, gateways: int, second
             "camera_updates_per_s": round(cameras / PERIOD, 1), "requests": len(ms), "late_sends": late[0],
             "p50_ms": round(float(np.percentile(ms, 50)), 1), "p99_ms": round(float(np.percentile(ms, 99)), 1),
             "lost_updates": lost[0], "updates": updates,
-            "gateway_threads_cores": round(thread_cpu[0] / (steps * PERIOD), 2)}, kept
+            "gateway_threads_cores": round(thread_cpu[0] / (steps * PERIOD), 2),
+            # cores busy per kind of process while the gateways send: where a 2-core budget goes
+            "cores_used": {k: round((after[k] - before.get(k, 0.0)) / wall, 2) for k in sorted(after)
+                           if after[k] - before.get(k, 0.0) > 0.01 * wall}}, kept
 
 
 def cpu_seconds() -> dict:
@@ -278,12 +303,7 @@ def main(argv=None) -> int:
         res["frames_per_s_64_vs_1"] = round(64 * res["predict_64_frames"]["requests_per_s"]
                                             / res["predict_one_frame"]["requests_per_s"], 1)
         print(json.dumps(res, indent=1), file=sys.stderr)
-        before, t0 = cpu_seconds(), time.perf_counter()
         summary, kept = camera_load(port, args.cameras, args.pedestrians, args.gateways, args.seconds, args.stagger)
-        after, wall = cpu_seconds(), time.perf_counter() - t0
-        # cores busy per kind of process during the camera phase: where a 2-core budget goes
-        summary["cores_used"] = {k: round((after[k] - before.get(k, 0.0)) / wall, 2) for k in sorted(after)
-                                 if after[k] - before.get(k, 0.0) > 0.01 * wall}
         res["cameras"] = summary
     finally:
         serve.shutdown()

@@ -98,7 +98,7 @@ def http_load(url: str, frames: Sequence[Any], cameras: int, seconds: float, tim
                 status, size = response.status, int(response.getheader(BATCH_SIZE_HEADER) or 0)
                 body = data if keep_bodies or status != 200 else None
                 if status != 200:
-                    error = data[:300].decode("utf-8", "replace")
+                    error = data[:2000].decode("utf-8", "replace")
             except (OSError, http.client.HTTPException) as e:
                 error = f"{type(e).__name__}: {e}"
                 if connection is not None:

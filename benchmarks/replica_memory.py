@@ -15,7 +15,6 @@ import argparse
 import http.client
 import json
 import os
-import secrets
 import socket
 import sys
 import threading
@@ -93,9 +92,13 @@ def main() -> None:
                     help="max_inflight_bytes to compare, MiB (2**20 MiB: the budget out of the way)")
     ap.add_argument("--json")
     args = ap.parse_args()
-    os.environ.setdefault("RAY_AUTH_MODE", "token")
-    os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(32))
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    from pishgu_edge.cli.serve import local_ray_environment
+    from pishgu_edge.serve_proxy import MAX_PER_CLIENT_ENV
+
+    local_ray_environment(os.environ)
+    # the replica's own bound is what is measured: the 64 posting clients share 127.0.0.1, so the proxy's
+    # per-client limit (which would refuse most of them first) is off here
+    os.environ[MAX_PER_CLIENT_ENV] = "0"
     import ray
     from ray import serve
 

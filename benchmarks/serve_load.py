@@ -67,6 +67,12 @@ def handle_load(handle, frames, cameras: int, seconds: float, timeout: float = 1
 
 def measure(model="eth", cameras=32, subjects=8, seconds=5.0, replicas=(1,), max_batch_size=32, batch_wait_ms=5.0,
             via=("http",), num_cpus=2, seed=0) -> dict:
+    from pishgu_edge.cli.serve import local_ray_environment
+    from pishgu_edge.serve_proxy import DEFAULT_MAX_PER_CLIENT, MAX_PER_CLIENT_ENV
+
+    local_ray_environment(os.environ)  # before Ray is imported, as `pishgu-edge serve`: loopback, token auth, the
+    # proxy middlewares; all the simulated cameras share 127.0.0.1: the per-client limit lets each have its request
+    os.environ.setdefault(MAX_PER_CLIENT_ENV, str(max(DEFAULT_MAX_PER_CLIENT, cameras)))
     import ray
     from load_generator import http_load
     from ray import serve
@@ -77,7 +83,6 @@ def measure(model="eth", cameras=32, subjects=8, seconds=5.0, replicas=(1,), max
     from pishgu_edge.timing import cpu_model, synthetic_frames
 
     resolve(model)
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # localhost only
     ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, object_store_memory=100 * 2**20,
              log_to_driver=False)
     rows = []

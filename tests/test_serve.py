@@ -447,9 +447,12 @@ def test_a_replica_killed_under_load_is_replaced(cluster, predictor, frames):
     assert "replaced" in events, "no replacement replica came up within 60 s"
     assert result.latency.max() < TIMEOUT + 1.0  # nothing hangs
     check_answers(result, predictor, frames)
-    for _, status, error in failed:  # a clear error: an HTTP error with a text, or the connection's own
-        # (408: the proxy's own request timeout, seen once while the machine was loaded during the fail-over)
-        assert status in (0, 408, 500, 502, 503, 504) and error
+    for _, status, error in failed:  # a clear error: the connection's own, or an HTTP error in JSON (Ray's
+        # plain-text 500 for a request lost with the replica is rewritten as a 503 by the proxy middleware; 408: the
+        # proxy's own request timeout, seen once while the machine was loaded during the fail-over)
+        assert status in (0, 408, 502, 503, 504) and error, (status, error)
+        if status:
+            assert "error" in json.loads(error), error
     assert len(failed) <= 2 * CAMERAS  # at most the requests in flight around the kill, and a few more
     later = result.status[result.sent > events["replaced"] + 1.0]
     assert len(later) > 0 and (later == 200).all()

@@ -6,8 +6,9 @@ serve_config.yaml (2 replicas, one per node; 4 camera-stream shard actors, sprea
 over ``POST /streams`` through both replicas; then the worker node is killed (SIGKILL to all its processes at
 once) while the cameras keep sending, and later a new node joins. Checked:
 
-- the service keeps answering: a request answered 503 (or Ray's plain-text 500 for a request that was on the
-  dying replica), and a camera answered 503, are sent again; every camera answers again within a bound;
+- the service keeps answering: a request answered 503 (JSON with Retry-After, also for a request that was on the
+  dying replica: `pishgu_edge.serve_proxy` in Ray's proxy rewrites Ray's own plain-text 500), and a camera
+  answered 503, are sent again; every camera answers again within a bound;
 - no answer is ever wrong: each equals a local `TrackStream` fed the same detections (1e-5). An update whose
   answer was lost and that the retry finds already applied ("not after the previous update") is fed to the
   local stream too;
@@ -136,7 +137,7 @@ def post(port, body, timeout=REQUEST_TIMEOUT):
         raw, kind = response.read(), response.getheader("content-type", "")
         try:
             return response.status, json.loads(raw), kind
-        except ValueError:  # Ray's own answers (backpressure 503, a replica lost mid-request) may be plain text
+        except ValueError:  # never expected (every answer is JSON); kept as text for the failure's report
             return response.status, raw[:200].decode("utf-8", "replace"), kind
     finally:
         connection.close()
@@ -280,7 +281,9 @@ class Cluster:
         env = {k: v for k, v in os.environ.items()
                if not k.startswith("RAY_") and k not in ("PISHGU_API_TOKEN",)}
         env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=self.token, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
-                   RAY_USAGE_STATS_ENABLED="0", PYTHONUNBUFFERED="1")
+                   RAY_USAGE_STATS_ENABLED="0", PYTHONUNBUFFERED="1",
+                   # as docs/serving.md asks of every node: our middlewares in Ray's HTTP proxy
+                   RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH="pishgu_edge.serve_proxy:proxy_middlewares")
         self.env = env
         self.nodes = {}
         self.logs = {}
@@ -581,13 +584,11 @@ def test_two_node_cluster_survives_the_loss_of_its_worker_node():
                 assert steps == [], (camera, steps)  # state kept: never a new stream
         for g in gateways:
             assert all(k >= killed_at_step[g] for c in g.cameras for k in g.announced[c])
-        # Retried: 503 (JSON from the deployment, or Ray's backpressure text), and Ray's own plain-text 500 for a
-        # request that was on the worker's replica when it died (the router drops that replica after it); never
-        # the deployment's own JSON 500, never a failure before the kill
+        # Retried: JSON 503s only (from the deployment, Ray's backpressure, or a request that was on the worker's
+        # replica when it died, which Ray answers 500 in plain text and the proxy middleware rewrites); never a
+        # JSON 500 of the deployment's own, never a failure before the kill
         assert all(t >= 0 for t, *_ in failures), failures
-        lost_mid_request = [f for f in failures if f[1] == 500 and not f[2]]
-        assert all(f[1] == 503 for f in failures if f not in lost_mid_request), failures
-        assert len(lost_mid_request) <= 2 * GATEWAYS, failures
+        assert all(f[1] == 503 and f[2] for f in failures), failures
         assert counts["predictions"] > 0 and counts["compared"] >= len(cameras) * (10 + AFTER_RECOVERY + 5)
         assert served["worker"] > 0 and served["joined"] > 0, served  # the streams ran through both nodes' replicas
         # the lost shards live on the head now; the second replica on the node that joined

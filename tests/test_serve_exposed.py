@@ -8,6 +8,7 @@ import asyncio
 import http.client
 import json
 import os
+import select
 import socket
 import subprocess
 import sys
@@ -215,10 +216,9 @@ def call(port, method, path, body=None, token=TOKEN, timeout=TIMEOUT, headers=No
         response = connection.getresponse()
         raw = response.read()
         headers = {k.lower(): v for k, v in response.getheaders()}
-        # Ray's own backpressure 503 is plain text; everything the deployment answers is JSON
-        answer = raw.decode() if response.status == 503 and "json" not in headers.get("content-type", "") \
-            else json.loads(raw)
-        return response.status, answer, headers
+        # every answer is JSON: the deployment's, and Ray's own (backpressure 503) through the proxy middleware
+        assert headers.get("content-type") == "application/json", (response.status, headers, raw[:200])
+        return response.status, json.loads(raw), headers
     finally:
         connection.close()
 
@@ -442,7 +442,7 @@ def test_slow_clients_do_not_hold_the_service(service):
 
     def slow():
         while time.monotonic() < stop:
-            with socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT) as s:
+            with socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT, source_address=("127.0.0.2", 0)) as s:
                 s.sendall(b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n"
                           b"Authorization: Bearer " + TOKEN.encode() + b"\r\n\r\n{")
                 s.settimeout(0.5)
@@ -492,18 +492,57 @@ def test_slow_clients_do_not_hold_the_service(service):
     assert slow_status and set(slow_status) <= {"408", "503"} and "408" in slow_status
 
 
-def hold_slots(port, count, seconds):
+def hold_slots(port, count, seconds, sources=None):
     """`count` connections that announce a body and send none of it (each holds a replica slot until the
-    body deadline); closed after `seconds`."""
+    body deadline); closed after `seconds`. They come from loopback addresses other than the test's own
+    127.0.0.1 (`sources`; default as many as the proxy's per-client limit allows, 127.0.0.2 on)."""
+    from pishgu_edge.serve_proxy import DEFAULT_MAX_PER_CLIENT
+
+    sources = sources or [f"127.0.0.{2 + i // DEFAULT_MAX_PER_CLIENT}" for i in range(count)]
     sockets = []
-    for _ in range(count):
-        s = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT)
+    for i in range(count):
+        s = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT, source_address=(sources[i], 0))
         s.sendall(b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\nAuthorization: Bearer "
                   + TOKEN.encode() + b"\r\n\r\n")
         sockets.append(s)
+        time.sleep(0.01)  # Ray's router drops what exceeds its 8-request queue in one burst, even with free slots
     timer = threading.Timer(seconds, lambda: [s.close() for s in sockets])
     timer.start()
+    timer.sockets = sockets
     return timer
+
+
+def test_one_client_address_past_its_limit_gets_json_429_while_others_are_answered(service):
+    """32 requests in flight from 127.0.0.9 (bodies that never come): its 33rd waits about a second for a JSON 429
+    with Retry-After, refused in Ray's proxy (`pishgu_edge.serve_proxy`), while 127.0.0.1 is answered at once."""
+    from pishgu_edge.serve_proxy import DEFAULT_MAX_PER_CLIENT
+
+    port, _, _ = service
+    frame = synthetic_frames(get_domain("pedestrian"), [6], np.random.default_rng(8))[0]
+    timer = hold_slots(port, DEFAULT_MAX_PER_CLIENT, 3.0, ["127.0.0.9"] * DEFAULT_MAX_PER_CLIENT)
+    time.sleep(0.3)
+    try:
+        answered, _, _ = select.select(timer.sockets, [], [], 0)
+        assert not answered, f"{len(answered)} of the held requests were already answered"  # all 32 in flight
+        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT, source_address=("127.0.0.9", 0))
+        t0 = time.perf_counter()
+        connection.request("POST", "/predict", json.dumps({"positions": frame.tolist()}).encode(),
+                           {"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+        response = connection.getresponse()
+        refused, waited = (response.status, response.getheader("retry-after"), response.getheader("content-type"),
+                           json.loads(response.read())), time.perf_counter() - t0
+        connection.close()
+        t0 = time.perf_counter()
+        status, answer, _ = call(port, "POST", "/predict", {"positions": frame.tolist()})
+        other = time.perf_counter() - t0
+    finally:
+        timer.join()
+    print(f"\n[serve] per-client limit: 429 after {waited * 1000:.0f} ms; another address answered {status} in "
+          f"{other * 1000:.0f} ms")
+    assert refused[:3] == (429, "1", "application/json") and "limit is 32" in refused[3]["error"], refused
+    assert 0.9 <= waited < 1.0 + 2.0
+    assert status == 200 and other < 1.0, answer
+    assert call(port, "POST", "/predict", {"positions": frame.tolist()}, headers=None)[0] == 200
 
 
 def test_a_full_service_holds_or_refuses_and_recovers(service):

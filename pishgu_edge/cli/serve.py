@@ -19,6 +19,7 @@ import time
 from typing import MutableMapping
 
 from ..errors import PishguError
+from ..serve_proxy import PROXY_CALLBACK, PROXY_CALLBACK_ENV
 from .args import add_threads, positive_float, positive_int
 
 
@@ -43,12 +44,13 @@ def local_ray_environment(env: MutableMapping[str, str]) -> None:
     """Settings of a Ray instance that only this machine may reach, set in `env` before Ray is imported:
     token authentication on (with a fresh token unless one is given), every Ray server on loopback (Ray takes
     the node address 127.0.0.1 only when it believes it runs single-node, which this variable asks for), no
-    usage reports."""
+    usage reports, and `pishgu_edge.serve_proxy`'s middlewares in Ray's HTTP proxy."""
     env.setdefault("RAY_AUTH_MODE", "token")
     if env["RAY_AUTH_MODE"] == "token" and not env.get("RAY_AUTH_TOKEN") and not env.get("RAY_AUTH_TOKEN_PATH"):
         env["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
     env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     env.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    env.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # per-client limit and JSON errors in Ray's proxy
 
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
