@@ -18,6 +18,9 @@ per attack, `--seconds` each, in this order:
 - ``many_connections``: 500 connections post normal frames back to back;
 - ``kill_replica``: one replica's process gets SIGKILL a second into the phase.
 
+The normal clients connect from 127.0.0.1 and every attacker from 127.0.0.2 (``--attackers-from``), as two
+hosts would: the proxy's per-client limit (`pishgu_edge.serve_proxy`) tells them apart by address.
+
 Per phase: the normal clients' statuses and latency percentiles (every answer, 503s included), what the
 attackers got, whether any answer was not JSON, and each replica's and model worker's peak RSS. A frame whose
 predicting fails with MemoryError cannot be provoked from outside; tests/test_serve_exposed.py covers it.
@@ -126,19 +129,19 @@ def raw_status(sock: socket.socket) -> Any:
     return int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
 
 
-def announce(port: int, length: int) -> socket.socket:
-    sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+def announce(port: int, length: int, source: str) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=30, source_address=(source, 0))
     token = "".join(f"{k}: {v}\r\n" for k, v in TOKEN_HEADER.items())
     sock.sendall(f"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n{token}"
                  f"Content-Length: {length}\r\n\r\n".encode())
     return sock
 
 
-def slow_client(port: int, stop: threading.Event, tally: Tally) -> None:
+def slow_client(port: int, stop: threading.Event, tally: Tally, source: str) -> None:
     while not stop.is_set():
         t0 = time.perf_counter()
         try:
-            sock = announce(port, 100_000)
+            sock = announce(port, 100_000, source)
             sock.settimeout(1.0)
             status = None
             while not stop.is_set():
@@ -157,12 +160,12 @@ def slow_client(port: int, stop: threading.Event, tally: Tally) -> None:
             tally.add(status, time.perf_counter() - t0)
 
 
-def huge_body(port: int, stop: threading.Event, tally: Tally) -> None:
+def huge_body(port: int, stop: threading.Event, tally: Tally, source: str) -> None:
     block = b" " * (1 << 20)
     while not stop.is_set():
         t0 = time.perf_counter()
         try:
-            sock = announce(port, 500_000_000)
+            sock = announce(port, 500_000_000, source)
             sock.settimeout(5.0)
             try:
                 for _ in range(500):
@@ -184,9 +187,13 @@ def hostile_bodies() -> list:
             b'{"positions": [[[NaN, 1.0]' + b", [1.0, 1.0]" * 7 + b"]]}"]
 
 
-def hostile_loop(port: int, stop: threading.Event, tally: Tally) -> None:
+def hostile_loop(port: int, stop: threading.Event, tally: Tally, source: str) -> None:
     bodies = hostile_bodies()
-    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+
+    def connect() -> http.client.HTTPConnection:
+        return http.client.HTTPConnection("127.0.0.1", port, timeout=60, source_address=(source, 0))
+
+    connection = connect()
     k = 0
     while not stop.is_set():
         t0 = time.perf_counter()
@@ -195,7 +202,7 @@ def hostile_loop(port: int, stop: threading.Event, tally: Tally) -> None:
         except (OSError, http.client.HTTPException) as e:
             status, is_json = f"connection error ({type(e).__name__})", True
             connection.close()
-            connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            connection = connect()
         tally.add(status, time.perf_counter() - t0, is_json)
         k += 1
     connection.close()
@@ -209,15 +216,15 @@ def frame_body(subjects: int) -> bytes:
 
 
 def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_clients: int,
-              flood_from: str = "127.0.0.2") -> dict:
+              attackers_from: str = "127.0.0.2") -> dict:
     stop = threading.Event()
     normal, attackers = Tally(), Tally()
     threads = [threading.Thread(target=post_loop, args=(port, normal_body, stop, normal, PACE_S), daemon=True)
                for _ in range(normal_clients)]
 
     def many(target, count, *extra):
-        return [threading.Thread(target=target, args=(port, *extra, stop, attackers), daemon=True)
-                for _ in range(count)]
+        return [threading.Thread(target=target, args=(port, *extra, stop, attackers),
+                                 kwargs={"source": attackers_from}, daemon=True) for _ in range(count)]
 
     killed = None
     if name == "slow_clients":
@@ -233,7 +240,7 @@ def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_c
     flood = None
     if name == "many_connections":  # in a process of its own: 500 threads here would starve the normal clients' GIL
         flood = subprocess.Popen([sys.executable, __file__, "--flood", str(port), str(seconds),
-                                  TOKEN_HEADER["Authorization"], flood_from], stdout=subprocess.PIPE, text=True)
+                                  TOKEN_HEADER["Authorization"], attackers_from], stdout=subprocess.PIPE, text=True)
     for thread in threads:
         thread.start()
     if name == "kill_replica":
@@ -286,9 +293,9 @@ def main(argv=None) -> int:
     parser.add_argument("--phases", nargs="+", choices=PHASES, default=list(PHASES))
     parser.add_argument("--max-ongoing", type=int, help="the deployment's max_ongoing_requests (default: build's)")
     parser.add_argument("--max-queued", type=int, help="the deployment's max_queued_requests (default: build's)")
-    parser.add_argument("--flood-from", default="127.0.0.2", metavar="ADDRESS",
-                        help="loopback address of the 500 connections (default 127.0.0.2: another host than the "
-                             "normal clients' 127.0.0.1; give 127.0.0.1 for a flood the service cannot tell apart)")
+    parser.add_argument("--attackers-from", default="127.0.0.2", metavar="ADDRESS",
+                        help="loopback address of every attacker (default 127.0.0.2: another host than the normal "
+                             "clients' 127.0.0.1; give 127.0.0.1 for attackers the service cannot tell apart)")
     parser.add_argument("--json", type=Path, metavar="PATH")
     args = parser.parse_args(argv)
     if not (2 <= args.seconds <= 60 and 1 <= args.normal_clients <= 32):
@@ -309,7 +316,7 @@ def main(argv=None) -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    res = {"cpu": cpu_model(), "ray": ray.__version__, "seconds": args.seconds, "flood_from": args.flood_from,
+    res = {"cpu": cpu_model(), "ray": ray.__version__, "seconds": args.seconds, "attackers_from": args.attackers_from,
            "normal_clients": args.normal_clients, "pace_ms": PACE_S * 1000,
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                     cwd=ROOT).stdout.strip(), "phases": {}}
@@ -323,7 +330,7 @@ def main(argv=None) -> int:
                   route_prefix="/")
         time.sleep(2)
         for name in args.phases:
-            row = run_phase(name, port, args.seconds, normal_body, args.normal_clients, args.flood_from)
+            row = run_phase(name, port, args.seconds, normal_body, args.normal_clients, args.attackers_from)
             res["phases"][name] = row
             print(name, json.dumps(row), flush=True)
             time.sleep(3)  # let a killed replica come back and queues drain before the next phase
