@@ -61,13 +61,20 @@ def train(args) -> int:
     return int(any(codes))
 
 
+def fold_runs(prefix: str) -> dict:
+    """{held-out set: [(seed, run folder)]} of the finished runs of `prefix`; the all-sets run (``all``, the one
+    that ships) has no held-out set and is left out."""
+    runs = defaultdict(list)
+    for run_dir in sorted(RUNS.glob(f"{prefix}*_s*")):
+        held, seed = run_dir.name[len(prefix):].rsplit("_s", 1)
+        if held != "all" and (run_dir / "result.json").exists():
+            runs[held].append((int(seed), run_dir))
+    return runs
+
+
 def table(args) -> int:
     sigmas = args.sigmas or SIGMAS[args.domain]
-    runs = defaultdict(list)
-    for run_dir in sorted(RUNS.glob(f"{args.prefix}*_s*")):
-        held, seed = run_dir.name[len(args.prefix):].rsplit("_s", 1)
-        if (run_dir / "result.json").exists():
-            runs[held].append((int(seed), run_dir))
+    runs = fold_runs(args.prefix)
     out = {"prefix": args.prefix, "domain": args.domain, "sigmas": list(sigmas), "sets": {}}
     for held in sorted(runs):
         dom, sets, _ = load_data(args.domain, held, args.data_root)

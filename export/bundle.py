@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shlex
 import tempfile
 from pathlib import Path
 from typing import Optional
@@ -28,13 +27,9 @@ from pishgu_edge.timing import synthetic_frames
 
 from .model import Pishgu, PishguConfig
 from .onnx_export import attach_card, export, graph_card
+from .train import export_settings, exported_config
 
 AGREE = 1e-5  # relative: the rebuilt graph must give the trained file's outputs to float32 rounding
-
-
-def _shrink(command: str) -> float:
-    words = shlex.split(command)
-    return float(words[words.index("--shrink") + 1]) if "--shrink" in words else 1.0
 
 
 def lodo_metrics(path: Path) -> dict:
@@ -85,7 +80,7 @@ def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optiona
         Predictor(target)
         return target
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    config = dataclasses.replace(PishguConfig(**state["config"]), residual_scale=_shrink(spec.train_command))
+    config = exported_config(PishguConfig(**state["config"]), **export_settings(spec.train_command))
     model = Pishgu(config)
     model.load_state_dict(state["model"])
     with tempfile.TemporaryDirectory() as tmp:

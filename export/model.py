@@ -92,6 +92,13 @@ class PishguConfig:
     # a steady walker behind a jittery tracker from a turning one behind a clean one.
     noise_context: bool = field(default=False, metadata=field_help(
         "feed log(mean line-fit residual over the subject and its neighbours) into the GIN output (0 = off)"))
+    # A forecast combination, set after training (export/train.py --blend, chosen on held-out data sets by
+    # experiments/blend.py): the output is (1 - w) x the network's + w x a simple baseline's. Behind a tracker the
+    # network and a long-window CV err differently, and their mix beats both.
+    blend_baseline: str = field(default="", metadata=field_help(
+        "baseline (pishgu_edge.metrics: cv<k>, ca<k>) mixed into the output (empty = off)", cli=False))
+    blend_weight: float = field(default=0.0, metadata=field_help(
+        "its weight w in [0, 1): output = (1 - w) network + w baseline", cli=False))
     neighbour_radius: float = field(default=0.0, metadata=field_help(
         "neighbourhood radius R in the model's units (0 = every subject of the frame, the paper's GIN)"))
     max_neighbours: int = field(default=16, metadata=field_help("at most this many nearest neighbours within R"))
@@ -121,6 +128,10 @@ class PishguConfig:
                 parse_baseline(name)  # an InputError (a ValueError) naming the bad entry
             if len(set(self.choices)) != len(self.choices):
                 raise ValueError(f"kinematic_choice repeats a name: {self.kinematic_choice!r}")
+        if not 0 <= self.blend_weight < 1 or bool(self.blend_weight) != bool(self.blend_baseline):
+            raise ValueError("blend_weight must be in [0, 1), and > 0 exactly when a blend_baseline is named")
+        if self.blend_baseline:
+            parse_baseline(self.blend_baseline)
         if self.neighbour_radius < 0 or self.max_neighbours < 1:
             raise ValueError("neighbour_radius must be >= 0 and max_neighbours >= 1")
         if self.neighbour_radius and self.frame == "absolute":
@@ -319,6 +330,9 @@ class Pishgu(nn.Module):
         # the options whose limits depend on t_in, which the training CLI sets after building the config
         if c.velocity_steps >= t:
             raise ValueError(f"velocity_steps must be below t_in = {t}, got {c.velocity_steps}")
+        if c.blend_baseline and c.blend_baseline not in baseline_names(t):
+            raise ValueError(f"blend_baseline {c.blend_baseline!r} does not fit t_in = {t}; choose from "
+                             f"{baseline_names(t)}")
         if set(c.choices) - set(baseline_names(t)):
             raise ValueError(f"kinematic_choice {sorted(set(c.choices) - set(baseline_names(t)))} does not fit "
                              f"t_in = {t}; choose from {baseline_names(t)}")
@@ -343,6 +357,8 @@ class Pishgu(nn.Module):
         if c.kinematic_choice:
             self.choice = nn.Linear(256, len(c.choices))
             self.register_buffer("kinematics", kinematic_maps(c.choices, t, c.t_out), persistent=False)
+        if c.blend_baseline:
+            self.register_buffer("blend_map", kinematic_maps([c.blend_baseline], t, c.t_out)[0], persistent=False)
 
     # Each method below is one block of the ONNX graph (export/onnx_export.py builds them in this order).
     def to_frame(self, positions):
@@ -502,7 +518,16 @@ class Pishgu(nn.Module):
         offsets = self.head(h).cumsum(1)
         if self.config.cv_residual:
             offsets = offsets + self.kinematic_base(x, h)
-        return self.from_frame(offsets, undo, positions)
+        return self.blend(self.from_frame(offsets, undo, positions), positions)
+
+    def blend(self, future, positions):
+        """(1 - w) future + w baseline(positions), the baseline linear in the track relative to its last position."""
+        c = self.config
+        if not c.blend_baseline:
+            return future
+        last = positions[:, -1:]
+        baseline = last + torch.einsum("ti,nid->ntd", self.blend_map, positions - last)
+        return (1 - c.blend_weight) * future + c.blend_weight * baseline
 
 
 def count_parameters(model: nn.Module) -> int:

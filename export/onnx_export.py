@@ -490,6 +490,19 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
     return g.reshape(g.op("MatMul", weights, candidates), [-1, n_out])
 
 
+def blend(g: _Graph, model: Pishgu, frame: FrameView, future: str) -> str:
+    """`Pishgu.blend` on the flat future (n, 2 T_out): the baseline is one linear map of the flat track, so the mix
+    is one product added to the scaled future."""
+    c = model.config
+    if not c.blend_baseline:
+        return future
+    maps = _track_maps(c.t_in, c.t_out)
+    relative = np.kron(_np(model.blend_map).T, np.eye(2))  # (2 T_in, 2 T_out) on the track minus its last position
+    baseline = (maps["eye"] - maps["last"]) @ relative + maps["to_end"]
+    return g.gemm(frame.flat, c.blend_weight * baseline,
+                  c=g.op("Mul", future, g.const(np.array(1.0 - c.blend_weight), "keep")), name="blend")
+
+
 def _model(g: _Graph, config: PishguConfig, outputs: dict) -> onnx.ModelProto:
     """A model of the nodes in `g` with input `positions` and the named float outputs {name: tensor}."""
     shapes = {OUTPUT_NAME: ["n", config.t_out, 2]}
@@ -529,7 +542,7 @@ def blocks(model: Pishgu) -> tuple[_Graph, dict]:
     out["cbam2"] = cbam(g, out["conv2"], model.cbam2, h2, 128, 2 * h3)
     out["conv3"] = pair_conv(g, out["cbam2"], model.conv2Dc, leaky)
     out["cbam3"] = cbam(g, out["conv3"], model.cbam3, h3, 256, 1)  # (gated, gate)
-    out["future"] = head(g, model, out["frame"], *out["cbam3"])
+    out["future"] = blend(g, model, out["frame"], head(g, model, out["frame"], *out["cbam3"]))
     return g, out
 
 

@@ -507,6 +507,9 @@ def add_cli(sub) -> argparse.ArgumentParser:
     p.add_argument("--shrink", type=float, metavar="ALPHA",
                    help="export with the learned residual over constant velocity scaled by ALPHA in [0, 1] (chosen "
                         "on held-out data sets by experiments/shrink.py; folded into the last layer)")
+    p.add_argument("--blend", type=blend_option, metavar="BASELINE:W",
+                   help="export with the output mixed with a baseline: (1 - W) network + W BASELINE, e.g. cv7:0.2 "
+                        "(chosen on held-out data sets by experiments/blend.py; one product, no parameters)")
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
@@ -529,6 +532,35 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
     return TrainOptions(model=model, **{k: v for k, v in given.items() if k not in model_names})
 
 
+def blend_option(text: str) -> Tuple[str, float]:
+    """``--blend BASELINE:W`` -> (baseline, weight); the names and range are checked by PishguConfig."""
+    name, _, weight = text.partition(":")
+    try:
+        return name.strip(), float(weight)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected BASELINE:WEIGHT such as cv7:0.2, got {text!r}") from None
+
+
+def exported_config(config: PishguConfig, shrink: Optional[float] = None,
+                    blend: Optional[Tuple[str, float]] = None) -> PishguConfig:
+    """The config a trained model is exported with: the residual scaled by `shrink`, the output mixed with
+    `blend` (baseline, weight); the training itself never sees either."""
+    if shrink is not None:
+        config = replace(config, residual_scale=shrink)
+    if blend is not None:
+        config = replace(config, blend_baseline=blend[0], blend_weight=blend[1])
+    return config
+
+
+def export_settings(command: str) -> dict:
+    """exported_config's keywords as a recorded training command (a card's train_command) gives them."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--shrink", type=float)
+    p.add_argument("--blend", type=blend_option)
+    known, _ = p.parse_known_args(shlex.split(command))
+    return {"shrink": known.shrink, "blend": known.blend}
+
+
 def command_of(args: argparse.Namespace) -> str:
     """The canonical command line that reproduces this run (every training option explicit)."""
     parts = ["python", "-m", "export", "train", "--domain", args.domain]
@@ -540,6 +572,8 @@ def command_of(args: argparse.Namespace) -> str:
             parts += [_flag(f), str(getattr(o.model if owner is PishguConfig else o, f.name))]
     if args.shrink is not None:
         parts += ["--shrink", str(args.shrink)]
+    if args.blend is not None:
+        parts += ["--blend", f"{args.blend[0]}:{args.blend[1]}"]
     if args.max_scenes:
         parts += ["--max-scenes", str(args.max_scenes)]
     return " ".join(shlex.quote(p) for p in parts)
@@ -551,8 +585,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         o = options_from_args(args)
-        if args.shrink is not None:
-            replace(o.model, residual_scale=args.shrink)  # checked before training, not after
+        exported_config(o.model, args.shrink, args.blend)  # the config's own checks, before the data is read
     except ValueError as e:
         print(f"python -m export train: error: {e}", file=sys.stderr)
         return 2
@@ -561,14 +594,19 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else DEFAULT_RUNS / f"{name}_s{o.seed}"
     out = Path(args.out) if args.out else run_dir / f"{name}.onnx"
     dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes)
+    try:  # what depends on the domain's t_in (a blend baseline's window), checked before training, not after
+        Pishgu(exported_config(o.model_config(dom.t_in, dom.t_out), args.shrink, args.blend))
+    except ValueError as e:
+        print(f"python -m export train: error: {e}", file=sys.stderr)
+        return 2
     print(f"{name}: " + ", ".join(f"{part} {w.n_samples} samples / {w.n_scenes} scenes" for part, w in sets.items()),
           file=sys.stderr)
     res = fit(o, sets["train"], sets["val"], dom, run_dir, resume=args.resume,
               progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))
     command = command_of(args)
     model = res.model
-    if args.shrink is not None:  # the same weights, the residual scaled at export
-        model = Pishgu(replace(model.config, residual_scale=args.shrink))
+    if args.shrink is not None or args.blend is not None:  # the same weights, scaled or mixed at export
+        model = Pishgu(exported_config(model.config, args.shrink, args.blend))
         model.load_state_dict(res.model.state_dict())
         model.eval()
     spec = make_spec(o, model, dom, args.domain, args.split, desc, command, name, args.variant)

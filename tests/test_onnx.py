@@ -58,9 +58,12 @@ def _trained_looking(config, seed=0):
     PishguConfig.edge(8, 12, noise_context=True),
     PishguConfig.edge(8, 12, noise_context=True, interaction=8, speed_floor=0.1, neighbour_radius=4.0,
                       max_neighbours=4),
+    PishguConfig.edge(8, 12, interaction=8, speed_floor=0.1, neighbour_radius=4.0, max_neighbours=4,
+                      blend_baseline="cv7", blend_weight=0.2),
+    PishguConfig(t_in=15, t_out=25, blend_baseline="ca4", blend_weight=0.5),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
-                 f"-n{int(c.noise_context)}")
+                 f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
@@ -237,6 +240,31 @@ def test_the_kinematic_choice_mixes_the_runtimes_baselines():
     np.testing.assert_allclose(model(x).detach().numpy(), want, atol=2e-4)
     proto = build_graph(model)
     assert compare(model, proto, sizes=(1, 3))["rel"] < 1e-4
+
+
+def test_the_blend_mixes_the_network_with_the_runtimes_baseline():
+    """A blended model predicts (1 - w) x the same weights unblended + w x pishgu_edge's baseline, in torch and in
+    the graph, with no parameter of its own."""
+    import dataclasses
+
+    from pishgu_edge.metrics import baseline_predict
+
+    config = PishguConfig.edge(8, 12, interaction=8, speed_floor=0.1, neighbour_radius=4.0, max_neighbours=4)
+    plain = _trained_looking(config)
+    blended = Pishgu(dataclasses.replace(config, blend_baseline="cv7", blend_weight=0.3)).eval()
+    blended.load_state_dict(plain.state_dict())
+    x = torch.from_numpy(np.cumsum(np.random.default_rng(5).normal(0, 0.4, (9, 8, 2)), 1).astype(np.float32) + 7)
+    with torch.no_grad():
+        want = 0.7 * plain(x).numpy() + 0.3 * baseline_predict("cv7", x.numpy(), 12)
+        np.testing.assert_allclose(blended(x).numpy(), want, atol=1e-4)
+    assert count_parameters(blended) == count_parameters(plain)
+    assert compare(blended, build_graph(blended), sizes=(1, 9, 158))["rel"] < 1e-4
+    for bad in ({"blend_baseline": "cv7"}, {"blend_weight": 0.2}, {"blend_baseline": "cv7", "blend_weight": 1.0},
+                {"blend_baseline": "xx3", "blend_weight": 0.2}):
+        with pytest.raises(ValueError):
+            dataclasses.replace(config, **bad)
+    with pytest.raises(ValueError, match="does not fit t_in = 8"):
+        Pishgu(dataclasses.replace(config, blend_baseline="cv8", blend_weight=0.2))
 
 
 def test_options_that_depend_on_t_in_are_checked_with_the_model():

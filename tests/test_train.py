@@ -24,6 +24,7 @@ from export.onnx_export import graph_inputs  # noqa: E402
 from pishgu_edge.card import ModelSpec  # noqa: E402
 from pishgu_edge.domains import get_domain  # noqa: E402
 from pishgu_edge.evaluate import score  # noqa: E402
+from pishgu_edge.metrics import baseline_predict  # noqa: E402
 from pishgu_edge.predictor import Predictor  # noqa: E402
 from pishgu_edge.windows import Windows  # noqa: E402
 
@@ -194,6 +195,17 @@ def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
     assert args2.func(args2) == 0
     meta2 = {p.key: p.value for p in onnx.load(str(tmp_path / "b.onnx")).metadata_props}
     assert ModelSpec.from_metadata(meta2).metrics["test"] == card.metrics["test"]
+    # The same checkpoint exported with a blend: the card says so, and the file predicts the mix.
+    args3 = parser.parse_args(["train", "--domain", "eth_ucy", "--split", "hotel", "--epochs", "2",
+                               "--max-scenes", "24", "--batch-scenes", "8", "--no-progress",
+                               "--run-dir", str(tmp_path / "run"), "--out", str(tmp_path / "c.onnx"),
+                               "--resume", "--blend", "cv4:0.3"])
+    assert args3.func(args3) == 0
+    blended = Predictor(tmp_path / "c.onnx")
+    assert "--blend cv4:0.3 --max-scenes 24" in blended.spec.train_command
+    frame = np.cumsum(np.random.default_rng(2).normal(0.3, 0.2, (5, 8, 2)), 1).astype(np.float32)
+    want = 0.7 * Predictor(out).predict(frame) + 0.3 * baseline_predict("cv4", frame, 12)
+    np.testing.assert_allclose(blended.predict(frame), want, atol=1e-4)
 
 
 def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
@@ -216,8 +228,8 @@ def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     # Every field has a flag, and the canonical command reproduces the same options.
     flags = {a.dest for a in parser._subparsers._group_actions[0].choices["train"]._actions}
     expected = {f.name for f in train.fields(train.TrainOptions)} - {"model"}
-    expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out"}
-    assert expected | {"shrink"} <= flags
+    expected |= {f.name for f in train.fields(PishguConfig)} - {"t_in", "t_out", "blend_baseline", "blend_weight"}
+    assert expected | {"shrink", "blend"} <= flags  # the blend is set at export only, by --blend
     again = parser.parse_args(shlex.split(command)[3:])
     assert train.options_from_args(again) == replace(o, threads=1)
 
@@ -282,3 +294,20 @@ def test_val_noise_selects_on_noisy_inputs_and_trains_the_same(trained, synth_se
     assert noisy.best_val["ade"] == min(r["val_ade"] for r in noisy.history)
     with pytest.raises(ValueError, match="val_noise"):
         train.TrainOptions(val_noise=-1.0)
+
+
+def test_blend_is_an_export_setting_recorded_in_the_command():
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--domain", "pedestrian", "--blend", "cv7:0.2", "--shrink", "0.9"])
+    command = train.command_of(args)
+    assert command.endswith("--shrink 0.9 --blend cv7:0.2")
+    settings = train.export_settings(command)
+    assert settings == {"shrink": 0.9, "blend": ("cv7", 0.2)}
+    config = train.exported_config(PishguConfig.edge(8, 12), **settings)
+    assert (config.residual_scale, config.blend_baseline, config.blend_weight) == (0.9, "cv7", 0.2)
+    assert train.export_settings("python -m export train --domain pedestrian") == {"shrink": None, "blend": None}
+    with pytest.raises(SystemExit):  # argparse: BASELINE:WEIGHT
+        parser.parse_args(["train", "--domain", "pedestrian", "--blend", "cv7"])
+    with pytest.raises(ValueError, match="blend_weight"):
+        train.exported_config(PishguConfig.edge(8, 12), blend=("cv7", 1.5))
