@@ -39,7 +39,7 @@ Headers = Iterable[Tuple[bytes, bytes]]
 
 async def send_json(send: Send, status: int, message: str, headers: Headers = ()) -> None:
     body = json.dumps({"error": message}).encode()
-    kept = [(k, v) for k, v in headers if k.lower() not in (b"content-type", b"content-length")]
+    kept = [(k, v) for k, v in headers if k.lower() not in (b"content-type", b"content-length", b"transfer-encoding")]
     if status in (429, 503) and not any(k.lower() == b"retry-after" for k, _ in kept):
         kept.append((b"retry-after", str(RETRY_AFTER_S).encode()))
     await send({"type": "http.response.start", "status": status,

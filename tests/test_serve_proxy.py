@@ -39,7 +39,8 @@ def plain(status, text, more=False):
     """An ASGI app that answers like Ray's proxy does on its own: plain text, optionally in two chunks."""
     async def app(request_scope, receive, send):
         await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"text/plain; charset=utf-8"), (b"x-request-id", b"abc")]})
+                    "headers": [(b"content-type", b"text/plain; charset=utf-8"), (b"x-request-id", b"abc"),
+                                (b"transfer-encoding", b"chunked")]})
         if more:
             await send({"type": "http.response.body", "body": text[:5].encode(), "more_body": True})
             await send({"type": "http.response.body", "body": text[5:].encode()})
@@ -53,7 +54,7 @@ def test_plain_text_500_becomes_json_503_to_retry_and_other_errors_json_with_the
                                                        scope())))
     assert status == 503 and headers["retry-after"] == "1" and headers["content-type"] == "application/json"
     assert "Internal Server Error" in json.loads(body)["error"] and headers["x-request-id"] == "abc"
-    assert int(headers["content-length"]) == len(body)
+    assert int(headers["content-length"]) == len(body) and "transfer-encoding" not in headers
     status, headers, body = answer(asyncio.run(collect(JsonErrors(plain(408, "Request timed out")), scope())))
     assert status == 408 and json.loads(body) == {"error": "Request timed out"} and "retry-after" not in headers
 
