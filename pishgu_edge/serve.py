@@ -37,7 +37,8 @@ import numpy as np
 
 from . import serve_limits as limits
 from . import serve_streams as streams
-from .errors import PishguError
+from .checks import FrameChecks
+from .errors import InputError, PishguError
 from .registry import resolve
 from .serve_worker import Outcome, WorkerLink
 
@@ -117,6 +118,7 @@ class PishguDeployment:
         # worker answered as a JSON 503 by this replica
         self._worker = WorkerLink(model, threads, max_speed, MAX_SUBJECTS)
         self.spec = self._worker.spec
+        self._frame_checks = FrameChecks(self.spec)  # only its array conversion: the worker checks the values
         self._card = json.loads(json.dumps(dataclasses.asdict(self.spec), default=str))
         self._token = api_token
         request_limits = dict(request_limits or {})
@@ -170,6 +172,17 @@ class PishguDeployment:
         """The model card (`ModelSpec` fields) as a JSON-ready dict."""
         return self._card
 
+    def _as_array(self, frame: Any) -> Any:
+        """A positions list as the array the worker's Predictor would make of it (the same checks: a bool, a ragged
+        list, a wrong shape are refused alike); anything else, or a list those checks refuse, as it is, for the
+        worker to answer in its own words."""
+        if not isinstance(frame, list):
+            return frame
+        try:
+            return self._frame_checks.array(frame)
+        except InputError:
+            return frame
+
     async def __call__(self, request: Request) -> Response:
         path = request.url.path
         root = request.scope.get("root_path", "")
@@ -200,6 +213,8 @@ class PishguDeployment:
             frames, many = limits.frames_of(document, self.spec.t_in)
             large = limits.check_subjects(frames, MAX_SUBJECTS) > LARGE_REQUEST_SUBJECTS
             frames = [_as_frame(frame, self.spec.t_in) for frame in frames]
+            if large:  # nested lists cost the worker more to unpickle than to predict: send arrays
+                frames = [self._as_array(frame) for frame in frames]
             if many:
                 futures = await self._worker.predict_frames(frames, large=large)
                 return _answer({"model": self.spec.name, "futures": [_to_json(f) for f in futures]})

@@ -9,6 +9,7 @@ import contextlib
 import hmac
 import json
 import os
+import re
 from typing import Any, AsyncIterator, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
@@ -65,8 +66,38 @@ def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
     return out
 
 
+_STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def _fast_parse(body: bytes) -> Any:
+    """orjson's reading of a body that holds at most one JSON object (a positions frame: numbers in lists), with
+    that object's keys counted in the text, so that a repeated key is not lost; _MISSING where it cannot tell (more
+    objects, or what orjson refuses: NaN, huge integers, lone surrogates, deep nesting, another encoding), for the
+    strict reader to decide and word."""
+    if orjson is None:
+        return _MISSING
+    structure = _STRINGS.sub(b"", body)  # strings out: what is left of ':' and '{' is the document's own
+    if structure.count(b"{") > 1:
+        return _MISSING
+    try:
+        document = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return _MISSING
+    if isinstance(document, dict) and len(document) != structure.count(b":"):
+        return _MISSING  # a repeated key
+    return document
+
+
+_MISSING = object()
+
+
 def parse_json(body: bytes) -> Any:
-    """The decoded body; RequestError (400) for anything but one strict JSON document."""
+    """The decoded body; RequestError (400) for anything but one strict JSON document. A large positions frame is
+    read by orjson (half the time of the standard reader); anything it cannot vouch for by the strict reader."""
+    if len(body) > PARSE_INLINE_BYTES:
+        document = _fast_parse(body)
+        if document is not _MISSING:
+            return document
     try:
         return json.loads(body, object_pairs_hook=_unique_keys)
     except RequestError:

@@ -7,6 +7,7 @@ Loopback only (127.0.0.1); every request has a timeout; every load is bounded in
 import asyncio
 import http.client
 import json
+import math
 import os
 import select
 import socket
@@ -90,6 +91,30 @@ def test_strict_json_refuses_what_json_lets_through():
     assert frames_of({"frames": [[], {}]}, 8) == ([[], {}], True)
     with pytest.raises(RequestError, match="frame 1 must be"):
         frames_of({"frames": [[], 3]}, 8)
+
+
+def test_large_bodies_read_fast_and_just_as_strictly():
+    """Bodies past PARSE_INLINE_BYTES that hold at most one object go through orjson: the same document as the
+    standard reader, and every refusal (or NaN, which the standard reader takes) exactly as before."""
+    from pishgu_edge.serve_limits import PARSE_INLINE_BYTES, RequestError, parse_json
+
+    rng = np.random.default_rng(9)
+    frame = (rng.normal(0, 100, (2000, 8, 2))).tolist()
+    body = json.dumps({"positions": frame}).encode()
+    assert len(body) > PARSE_INLINE_BYTES and parse_json(body) == json.loads(body)
+    pad = b" " * PARSE_INLINE_BYTES  # whitespace: the same document, now large
+    tricky = b'{"positions": [[[1, 2]]], "note": "a : { b \\" : {"}' + pad
+    assert parse_json(tricky) == json.loads(tricky)  # ':' and '{' inside strings are not the document's
+    assert parse_json(b"[" + b"1.5, " * 20000 + b"2]") == [1.5] * 20000 + [2]
+    for body, message in ((b'{"positions": [], "positions": [[1]]}' + pad, "duplicate key"),
+                          (b'{"tracks": {"1": [], "1": []}}' + pad, "duplicate key"),
+                          (b'{"tracks": {"\\ud800": []}}' + pad, "not valid Unicode"),
+                          (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+                          (b'{"a": [1, 2' + pad, "not JSON")):
+        with pytest.raises(RequestError, match=message):
+            parse_json(body)
+    nan = parse_json(b'{"positions": [[[NaN, 1.0]]]}' + pad)  # taken, as before: the Predictor names it
+    assert math.isnan(nan["positions"][0][0][0])
 
 
 def test_body_limits_and_token_check():
@@ -328,6 +353,22 @@ def test_a_large_request_does_not_hold_up_small_ones(service, predictor):
     # the handle routes a large frame the same way, and answers it the same
     np.testing.assert_allclose(handle.predict.remote(large).result(timeout_s=TIMEOUT), predictor.predict(large),
                                atol=1e-4)
+
+
+def test_a_large_bad_frame_is_refused_in_the_same_words_as_a_small_one(service):
+    """Large position frames cross to the worker as arrays; a bool or a ragged list in one is still answered as
+    the Predictor words it for a small frame with the same defect."""
+    port = service[0]
+    frame = synthetic_frames(get_domain("pedestrian"), [1_500], np.random.default_rng(10))[0].tolist()
+    with_bool = [list(map(list, subject)) for subject in frame]
+    with_bool[3][2][1] = True
+    ragged = [list(subject) for subject in frame]
+    ragged[5] = ragged[5][:7]
+    for bad in (with_bool, ragged):
+        status, answer, _ = call(port, "POST", "/predict", {"positions": bad})
+        small_status, small_answer, _ = call(port, "POST", "/predict", {"positions": bad[:8]})
+        same = answer["error"].replace("(1500,)", "(8,)")  # numpy's detail names the frame's own length
+        assert status == small_status == 400 and same == small_answer["error"], (answer, small_answer)
 
 
 def test_streams_over_http_equal_local_streams_and_shard_loss_is_announced(service, predictor):
