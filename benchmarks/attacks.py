@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from replica_memory import peak_rss_mb, processes  # noqa: E402
+from replica_memory import peak_rss_mb, processes, report, run_threads  # noqa: E402
 
 TOKEN_HEADER: dict = {}
 PACE_S = 0.05
@@ -273,12 +273,7 @@ def flood(port: int, seconds: float, authorization: str, source: str, connection
     stop, tally = threading.Event(), Tally()
     threads = [threading.Thread(target=post_loop, args=(port, frame_body(8), stop, tally, 0.0, source), daemon=True)
                for _ in range(connections)]
-    for thread in threads:
-        thread.start()
-    time.sleep(seconds)
-    stop.set()
-    for thread in threads:
-        thread.join(90)
+    run_threads(threads, stop, seconds)
     print(json.dumps(tally.summary()))
 
 
@@ -337,9 +332,7 @@ def main(argv=None) -> int:
     finally:
         serve.shutdown()
         ray.shutdown()
-    print(json.dumps(res, indent=1))
-    if args.json is not None:
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    report(res, args.json)
     return 0
 
 

@@ -47,6 +47,10 @@ except ImportError:
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from replica_memory import report  # noqa: E402
+
 PERIOD = 0.4  # 2.5 Hz
 
 
@@ -309,9 +313,7 @@ def main(argv=None) -> int:
         serve.shutdown()
         ray.shutdown()
     res["cameras"].update(check(kept, args.model))
-    print(json.dumps(res, indent=1))
-    if args.json is not None:
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    report(res, args.json)
     return 0
 
 

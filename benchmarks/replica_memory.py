@@ -52,6 +52,23 @@ def peak_rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def run_threads(threads: list, stop: threading.Event, seconds: float) -> None:
+    """Start `threads`, let them run for `seconds`, set `stop` and wait for them (at most 90 s each)."""
+    for thread in threads:
+        thread.start()
+    time.sleep(seconds)
+    stop.set()
+    for thread in threads:
+        thread.join(90)
+
+
+def report(result: dict, path) -> None:
+    """A benchmark's result on stdout, and as JSON at `path` (if given)."""
+    print(json.dumps(result, indent=1))
+    if path is not None:
+        Path(path).write_text(json.dumps(result, indent=2) + "\n")
+
+
 def post_loop(port: int, body: bytes, stop: threading.Event, statuses: Counter, latencies: list) -> None:
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
     while not stop.is_set():
@@ -74,12 +91,7 @@ def attack(port: int, attackers: int, seconds: float, big: bytes, small: bytes) 
     bad_lat, good_lat = [], []
     threads = [threading.Thread(target=post_loop, args=(port, big, stop, bad, bad_lat)) for _ in range(attackers)]
     threads += [threading.Thread(target=post_loop, args=(port, small, stop, good, good_lat)) for _ in range(4)]
-    for t in threads:
-        t.start()
-    time.sleep(seconds)
-    stop.set()
-    for t in threads:
-        t.join(90)
+    run_threads(threads, stop, seconds)
     return {"attacker_statuses": dict(bad), "normal_statuses": dict(good),
             "normal_p99_ms": round(1000 * float(np.percentile(good_lat, 99)), 1) if good_lat else None}
 

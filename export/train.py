@@ -504,12 +504,7 @@ def add_cli(sub) -> argparse.ArgumentParser:
         shown = ", ".join(f"{d[f.name]} ({k})" for k, d in DOMAIN_DEFAULTS.items()) if per_domain else default
         p.add_argument(_flag(f), type=_bool if kind is bool else kind, default=None, choices=f.metadata.get("choices"),
                        metavar="BOOL" if kind is bool else None, help=f"{f.metadata.get('help', '')} (default {shown})")
-    p.add_argument("--shrink", type=float, metavar="ALPHA",
-                   help="export with the learned residual over constant velocity scaled by ALPHA in [0, 1] (chosen "
-                        "on held-out data sets by experiments/shrink.py; folded into the last layer)")
-    p.add_argument("--blend", type=blend_option, metavar="BASELINE:W",
-                   help="export with the output mixed with a baseline: (1 - W) network + W BASELINE, e.g. cv7:0.2 "
-                        "(chosen on held-out data sets by experiments/blend.py; one product, no parameters)")
+    add_export_settings(p)
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
@@ -552,11 +547,20 @@ def exported_config(config: PishguConfig, shrink: Optional[float] = None,
     return config
 
 
+def add_export_settings(p: argparse.ArgumentParser) -> None:
+    """The flags of exported_config's keywords (``train``'s, and what `export_settings` reads back)."""
+    p.add_argument("--shrink", type=float, metavar="ALPHA",
+                   help="export with the learned residual over constant velocity scaled by ALPHA in [0, 1] (chosen "
+                        "on held-out data sets by experiments/shrink.py; folded into the last layer)")
+    p.add_argument("--blend", type=blend_option, metavar="BASELINE:W",
+                   help="export with the output mixed with a baseline: (1 - W) network + W BASELINE, e.g. cv7:0.2 "
+                        "(chosen on held-out data sets by experiments/blend.py; one product, no parameters)")
+
+
 def export_settings(command: str) -> dict:
     """exported_config's keywords as a recorded training command (a card's train_command) gives them."""
     p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--shrink", type=float)
-    p.add_argument("--blend", type=blend_option)
+    add_export_settings(p)
     known, _ = p.parse_known_args(shlex.split(command))
     return {"shrink": known.shrink, "blend": known.blend}
 

@@ -69,14 +69,8 @@ BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 
 
 def _subjects(frames: Sequence[Any]) -> int:
-    """Subjects of a handle call's frames (arrays, lists, {id: track}), for choosing the worker's lane."""
-    total = 0
-    for frame in frames:
-        try:
-            total += len(frame)
-        except TypeError:
-            pass  # not a frame at all: the Predictor says so
-    return total
+    """Subjects of a handle call's frames, for choosing the worker's lane."""
+    return sum(map(limits.count_subjects, frames))
 
 
 def _as_frame(frame: Any, t_in: int) -> Any:

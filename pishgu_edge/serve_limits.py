@@ -67,6 +67,7 @@ def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
 
 
 _STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"')
+_MISSING = object()  # what _fast_parse cannot vouch for
 
 
 def _fast_parse(body: bytes) -> Any:
@@ -86,9 +87,6 @@ def _fast_parse(body: bytes) -> Any:
     if isinstance(document, dict) and len(document) != structure.count(b":"):
         return _MISSING  # a repeated key
     return document
-
-
-_MISSING = object()
 
 
 def parse_json(body: bytes) -> Any:
@@ -235,7 +233,12 @@ def to_json_bytes(payload: Any) -> bytes:
 
 
 def count_subjects(frame: Any) -> int:
-    return len(frame) if isinstance(frame, (list, dict)) else 0
+    """A frame's subjects: its length (an array, a list of tracks, {id: track}); 0 for what has none (not a frame:
+    the Predictor says so)."""
+    try:
+        return len(frame)
+    except TypeError:
+        return 0
 
 
 def check_subjects(frames: List[Any], limit: int) -> int:
