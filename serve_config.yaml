@@ -8,7 +8,8 @@
 # nodes (or runtime_env env_vars from a secret) to require a bearer token; terminate TLS in front of port 8000.
 # Also on every node's `ray start`: RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH=pishgu_edge.serve_proxy:proxy_middlewares
 # (at most PISHGU_MAX_REQUESTS_PER_CLIENT requests in flight per client address, default 32, and JSON for Ray's own
-# error answers; behind a reverse proxy set PISHGU_CLIENT_HEADER=X-Forwarded-For).
+# error answers; behind a reverse proxy set PISHGU_CLIENT_HEADER=X-Forwarded-For), and
+# RAY_max_direct_call_object_size=1048576 (camera shards' answers inside Ray's calls, not through its object store).
 proxy_location: EveryNode  # one HTTP proxy per node; put a load balancer in front of them
 http_options:
   host: 0.0.0.0             # a cluster's proxies must be reachable from the load balancer; firewall the rest

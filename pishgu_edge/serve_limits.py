@@ -70,23 +70,38 @@ _STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"')
 _MISSING = object()  # what _fast_parse cannot vouch for
 
 
+def _objects_and_keys(document: Any) -> Tuple[int, int]:
+    """How many objects are reachable from `document` through objects alone, and how many keys they hold
+    (lists are not walked: a positions frame holds thousands of them and no object)."""
+    objects = keys = 0
+    stack = [document] if type(document) is dict else []
+    while stack:
+        value = stack.pop()
+        objects += 1
+        keys += len(value)
+        stack.extend(v for v in value.values() if type(v) is dict)
+    return objects, keys
+
+
 def _fast_parse(body: bytes) -> Any:
-    """orjson's reading of a body that holds at most one JSON object (a positions frame: numbers in lists), with
-    that object's keys counted in the text, so that a repeated key is not lost; _MISSING where it cannot tell (more
-    objects, or what orjson refuses: NaN, huge integers, lone surrogates, deep nesting, another encoding), for the
-    strict reader to decide and word."""
+    """orjson's reading of `body`, where the text shows that it lost nothing: as many objects found (through
+    objects) and as many keys kept as the text has '{' and ':' outside its strings, so a repeated key (orjson
+    keeps the last) or an object inside a list (not counted) sends the body to the strict reader. _MISSING where
+    it cannot tell, or orjson refuses (NaN, huge integers, lone surrogates, deep nesting, another encoding):
+    the strict reader decides and words it."""
     if orjson is None:
-        return _MISSING
-    structure = _STRINGS.sub(b"", body)  # strings out: what is left of ':' and '{' is the document's own
-    if structure.count(b"{") > 1:
         return _MISSING
     try:
         document = orjson.loads(body)
     except orjson.JSONDecodeError:
         return _MISSING
-    if isinstance(document, dict) and len(document) != structure.count(b":"):
-        return _MISSING  # a repeated key
-    return document
+    counts = _objects_and_keys(document)
+    if counts == (body.count(b"{"), body.count(b":")):  # no '{' or ':' in any string: the text's own
+        return document
+    structure = _STRINGS.sub(b"", body)  # strings out: what is left of ':' and '{' is the document's own
+    if counts == (structure.count(b"{"), structure.count(b":")):
+        return document
+    return _MISSING
 
 
 def parse_json(body: bytes) -> Any:

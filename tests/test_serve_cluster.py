@@ -283,7 +283,8 @@ class Cluster:
         env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=self.token, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
                    RAY_USAGE_STATS_ENABLED="0", PYTHONUNBUFFERED="1",
                    # as docs/serving.md asks of every node: our middlewares in Ray's HTTP proxy
-                   RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH="pishgu_edge.serve_proxy:proxy_middlewares")
+                   RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH="pishgu_edge.serve_proxy:proxy_middlewares",
+                   RAY_max_direct_call_object_size="1048576")
         self.env = env
         self.nodes = {}
         self.logs = {}

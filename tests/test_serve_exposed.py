@@ -94,8 +94,8 @@ def test_strict_json_refuses_what_json_lets_through():
 
 
 def test_large_bodies_read_fast_and_just_as_strictly():
-    """Bodies past PARSE_INLINE_BYTES that hold at most one object go through orjson: the same document as the
-    standard reader, and every refusal (or NaN, which the standard reader takes) exactly as before."""
+    """Bodies past PARSE_INLINE_BYTES go through orjson: the same document as the standard reader, and every
+    refusal (or NaN, which the standard reader takes) exactly as before, nested objects (camera bodies) included."""
     from pishgu_edge.serve_limits import PARSE_INLINE_BYTES, RequestError, parse_json
 
     rng = np.random.default_rng(9)
@@ -106,11 +106,18 @@ def test_large_bodies_read_fast_and_just_as_strictly():
     tricky = b'{"positions": [[[1, 2]]], "note": "a : { b \\" : {"}' + pad
     assert parse_json(tricky) == json.loads(tricky)  # ':' and '{' inside strings are not the document's
     assert parse_json(b"[" + b"1.5, " * 20000 + b"2]") == [1.5] * 20000 + [2]
+    cameras = {f"site:{c}": {"time": 1.5, "detections": {f"{c}{{{k}": [k, -k] for k in range(20)}} for c in range(300)}
+    for document in (cameras, {"frames": [{"x": [1]}, {"y": {"z": [2]}}], "pad": "p" * PARSE_INLINE_BYTES}):
+        body = json.dumps({"cameras": document}).encode()
+        assert len(body) > PARSE_INLINE_BYTES and parse_json(body) == json.loads(body)
     for body, message in ((b'{"positions": [], "positions": [[1]]}' + pad, "duplicate key"),
                           (b'{"tracks": {"1": [], "1": []}}' + pad, "duplicate key"),
                           (b'{"tracks": {"\\ud800": []}}' + pad, "not valid Unicode"),
                           (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
-                          (b'{"a": [1, 2' + pad, "not JSON")):
+                          (b'{"a": [1, 2' + pad, "not JSON"),
+                          (b'{"cameras": {"c:1": {"time": 1, "detections": {"7": [0, 0], "7": [1, 1]}}}}' + pad,
+                           "duplicate key"),  # deep inside, with ':' in an id
+                          (b'{"frames": [{"a": 1, "a": 2}]}' + pad, "duplicate key")):  # an object in a list
         with pytest.raises(RequestError, match=message):
             parse_json(body)
     nan = parse_json(b'{"positions": [[[NaN, 1.0]]]}' + pad)  # taken, as before: the Predictor names it
@@ -619,12 +626,36 @@ def test_a_full_service_holds_or_refuses_and_recovers(service):
     assert call(port, "POST", "/predict", {"positions": frame.tolist()})[0] == 200
 
 
-def test_ray_listens_on_loopback_only_and_wants_its_token(service):
-    _, _, context = service
+def _ray_processes() -> set:
     ours = {str(os.getpid())}
     for _ in range(3):  # Ray's processes are this process's descendants
         out = subprocess.run(["ps", "-eo", "pid=,ppid="], capture_output=True, text=True).stdout.split()
         ours |= {pid for pid, parent in zip(out[::2], out[1::2]) if parent in ours}
+    return ours
+
+
+def test_ray_processes_pass_shard_answers_inside_their_calls(service):
+    """local_ray_environment's settings reach Ray's own processes (they read them at start)."""
+    from pishgu_edge.cli.serve import INLINE_BYTES, INLINE_BYTES_ENV
+
+    seen = 0
+    for pid in _ray_processes() - {str(os.getpid())}:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                command = f.read()
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                environ = f.read().split(b"\0")
+        except OSError:  # gone meanwhile
+            continue
+        if b"raylet" in command or b"ServeRepli" in command or b"CameraShard" in command:
+            seen += 1
+            assert f"{INLINE_BYTES_ENV}={INLINE_BYTES}".encode() in environ, command[:200]
+    assert seen >= 2
+
+
+def test_ray_listens_on_loopback_only_and_wants_its_token(service):
+    _, _, context = service
+    ours = _ray_processes()
     listening = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True).stdout.splitlines()
     mine = [line.split() for line in listening if any(f"pid={pid}," in line for pid in ours)]
     # Ray Serve 2.61 binds each replica's inter-deployment gRPC server to [::]:0 in code (with Ray's token

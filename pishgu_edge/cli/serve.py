@@ -22,6 +22,11 @@ from ..errors import PishguError
 from ..serve_proxy import PROXY_CALLBACK, PROXY_CALLBACK_ENV
 from .args import add_threads, positive_float, positive_int
 
+#: Ray passes a call's arguments and results up to this size inside the call itself, larger ones through its
+#: shared-memory object store (default 100 kB). A camera shard's answers to one gateway request are a few hundred
+#: kB: through the store they cost the raylet 0.11 of the two cores in the 1,000-camera load (benchmarks/README.md).
+INLINE_BYTES_ENV, INLINE_BYTES = "RAY_max_direct_call_object_size", str(2**20)
+
 
 def non_negative_float(text: str) -> float:
     try:
@@ -44,13 +49,15 @@ def local_ray_environment(env: MutableMapping[str, str]) -> None:
     """Settings of a Ray instance that only this machine may reach, set in `env` before Ray is imported:
     token authentication on (with a fresh token unless one is given), every Ray server on loopback (Ray takes
     the node address 127.0.0.1 only when it believes it runs single-node, which this variable asks for), no
-    usage reports, and `pishgu_edge.serve_proxy`'s middlewares in Ray's HTTP proxy."""
+    usage reports, `pishgu_edge.serve_proxy`'s middlewares in Ray's HTTP proxy, and results up to 1 MiB passed
+    inside Ray's calls (INLINE_BYTES_ENV)."""
     env.setdefault("RAY_AUTH_MODE", "token")
     if env["RAY_AUTH_MODE"] == "token" and not env.get("RAY_AUTH_TOKEN") and not env.get("RAY_AUTH_TOKEN_PATH"):
         env["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
     env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     env.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     env.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # per-client limit and JSON errors in Ray's proxy
+    env.setdefault(INLINE_BYTES_ENV, INLINE_BYTES)
 
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
