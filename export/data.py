@@ -13,6 +13,8 @@ observed and future positions alike) with torch ops on the batch:
 * optional translation (normal, sigma metres per axis),
 * optional time smoothing of each scene's whole window (observed and future steps, a Gaussian of a random
   width in [0, smooth] steps per scene), so sources annotated with different smoothing look alike,
+* optional bend (a scene's road axis laid onto a circular arc of a curvature uniform in [-bend, bend] 1/m, every
+  subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves,
 * optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
   per scene uniformly in [0, noise_max] so one model sees clean and tracker-like inputs; ``noise_corr`` mixes in
   temporally correlated jitter (an AR(1) series of that coefficient, the same marginal sigma).
@@ -28,7 +30,7 @@ import torch
 
 from pishgu_edge.datasets import Windows
 
-__all__ = ["Batch", "SceneBatcher", "Augment", "full_batch"]
+__all__ = ["Batch", "SceneBatcher", "Augment", "bend_onto_arc", "full_batch"]
 
 
 @dataclass
@@ -121,11 +123,12 @@ class Augment:
     noise_max: float = 0.0  # per scene, a noise sigma uniform in [0, noise_max] (added to ``noise``)
     noise_corr: float = 0.0  # AR(1) coefficient of the noise along time (0 = white)
     smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
+    bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
 
     @property
     def active(self) -> bool:
         return (self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
-                or self.noise_max > 0 or self.smooth > 0)
+                or self.noise_max > 0 or self.smooth > 0 or self.bend > 0)
 
     def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
         if not self.active:
@@ -153,7 +156,18 @@ class Augment:
         def apply(p):  # p (n, T, 2); row vectors: p' = (p - c) M^T + c + shift
             return torch.einsum("ntj,nij->nti", p - ci, mi) + ti
 
-        obs, fut = apply(batch.obs), apply(batch.fut)
+        obs, fut = batch.obs, batch.fut
+        if self.bend > 0:  # before the rotation: the arc's axis is the scene's own direction of travel
+            curvature = (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.bend
+            travel = fut[:, -1] - obs[:, 0]
+            doubled = torch.atan2(2 * travel[:, 0] * travel[:, 1], travel[:, 0] ** 2 - travel[:, 1] ** 2)
+            weight = travel.norm(dim=1)  # the axis up to sign: opposite lanes agree on it
+            axis = 0.5 * torch.atan2(torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.sin(doubled)),
+                                     torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.cos(doubled)))
+            n_obs = obs.shape[1]
+            whole = bend_onto_arc(torch.cat([obs, fut], 1), centre[fi], axis[fi], curvature[fi])
+            obs, fut = whole[:, :n_obs], whole[:, n_obs:]
+        obs, fut = apply(obs), apply(fut)
         if self.smooth > 0:
             width = torch.rand(s, generator=g, dtype=dtype)[fi] * self.smooth
             whole = smooth_in_time(torch.cat([obs, fut], 1), width, math.ceil(3 * self.smooth))
@@ -162,6 +176,21 @@ class Augment:
             sigma = self.noise + torch.rand(s, generator=g, dtype=dtype)[fi] * self.noise_max
             obs = obs + jitter(obs.shape, self.noise_corr, g, dtype) * sigma[:, None, None]
         return Batch(obs, fut, fi, s)
+
+
+def bend_onto_arc(p: torch.Tensor, centre: torch.Tensor, axis: torch.Tensor, curvature: torch.Tensor) -> torch.Tensor:
+    """Each track of p (n, T, 2) in the frame of its scene (`centre` (n, 2), road `axis` (n,) radians) with the
+    axis laid onto a circle of `curvature` (n,) 1/m (> 0 bends left, 0 leaves it unchanged): a point `a` along the
+    axis and `b` across it goes to arc length `a` on the circle of radius 1/curvature - b about the same centre."""
+    c, s = torch.cos(axis)[:, None], torch.sin(axis)[:, None]
+    d = p - centre[:, None]
+    a, b = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    k = curvature[:, None]
+    angle = k * a
+    # sin(ka)/k and (1 - cos(ka))/k through sinc, exact and finite at k = 0
+    along = (1 - k * b) * a * torch.sinc(angle / math.pi)
+    across = b * torch.cos(angle) + 0.5 * k * a * a * torch.sinc(angle / (2 * math.pi)) ** 2
+    return torch.stack([along * c - across * s, along * s + across * c], -1) + centre[:, None]
 
 
 def smooth_in_time(p: torch.Tensor, width: torch.Tensor, half: int) -> torch.Tensor:

@@ -78,6 +78,8 @@ class TrainOptions:
         "AR(1) coefficient of the input noise along time (0 = white; jitter that lasts a few steps)"))
     aug_smooth: float = field(default=0.0, metadata=field_help(
         "per scene, Gaussian time smoothing of the whole window, width uniform in [0, this] steps"))
+    aug_bend: float = field(default=0.0, metadata=field_help(
+        "per scene, the road laid onto an arc of curvature uniform in [-this, this] 1/m (curves from straight roads)"))
     val_noise: float = field(default=0.0, metadata=field_help(
         "pick the best epoch on validation inputs with seeded Gaussian noise of this sigma (noise seed 0); "
         "the exported card's figures stay clean"))
@@ -116,7 +118,7 @@ class TrainOptions:
             raise ValueError(f"augment: unknown part(s) {sorted(unknown)}; use rotate, reflect or none")
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
-                       noise_corr=self.aug_noise_corr, smooth=self.aug_smooth)
+                       noise_corr=self.aug_noise_corr, smooth=self.aug_smooth, bend=self.aug_bend)
 
 
 # --------------------------------------------------------------------------------------------

@@ -311,3 +311,27 @@ def test_blend_is_an_export_setting_recorded_in_the_command():
         parser.parse_args(["train", "--domain", "pedestrian", "--blend", "cv7"])
     with pytest.raises(ValueError, match="blend_weight"):
         train.exported_config(PishguConfig.edge(8, 12), blend=("cv7", 1.5))
+
+
+def test_bend_lays_straight_lanes_onto_arcs():
+    from export.data import Batch, bend_onto_arc
+
+    t = torch.arange(40, dtype=torch.float64)[:, None]
+    lanes = torch.stack([torch.cat([12.0 * t * 0.1, torch.full_like(t, y)], 1) for y in (-3.5, 0.0, 3.5)])
+    centre, axis = torch.tensor([[5.0, 0.0]]).repeat(3, 1), torch.zeros(3, dtype=torch.float64)
+    torch.testing.assert_close(bend_onto_arc(lanes, centre, axis, torch.zeros(3, dtype=torch.float64)), lanes)
+    k = 1 / 150.0
+    bent = bend_onto_arc(lanes, centre, axis, torch.full((3,), k, dtype=torch.float64))
+    radius = (bent - torch.tensor([5.0, 150.0], dtype=torch.float64)).norm(dim=-1)  # about the circle's centre
+    for lane, y in zip(radius, (-3.5, 0.0, 3.5)):
+        torch.testing.assert_close(lane, torch.full_like(lane, 150.0 - y))  # each lane on its own circle
+    steps = (bent[1, 1:] - bent[1, :-1]).norm(dim=-1)  # the middle lane keeps its speed (chords of 1.2 m arcs)
+    torch.testing.assert_close(steps, torch.full_like(steps, 2 * 150 * math.sin(0.6 / 150)))
+    # in a batch, both directions of travel share one axis, and the future continues the observed arc
+    both = torch.cat([lanes[:1], lanes[1:2].flip(1)]).float()
+    b = Batch(both[:, :15], both[:, 15:], torch.zeros(2, dtype=torch.long), 1)
+    a = Augment(rotate=False, reflect=False, bend=0.01)(b, torch.Generator().manual_seed(3))
+    whole = torch.cat([a.obs, a.fut], 1)
+    turn = whole[:, 2:] - 2 * whole[:, 1:-1] + whole[:, :-2]
+    assert float(turn.norm(dim=-1).min()) > 1e-4  # bent, all along
+    assert not torch.allclose(a.obs, b.obs) and torch.isfinite(whole).all()
