@@ -259,6 +259,7 @@ def run_phase(name: str, port: int, seconds: float, normal_body: bytes, normal_c
         row["killed_pid"] = killed
     row["replica_peak_rss_mb"] = [round(peak_rss_mb(p), 1) for p in processes(b"ServeReplica:pishgu")]
     row["worker_peak_rss_mb"] = [round(peak_rss_mb(p), 1) for p in processes(b"ModelWorker")]
+    row["large_worker_peak_rss_mb"] = [round(peak_rss_mb(p), 1) for p in processes(b"LargeWorker")]
     return row
 
 

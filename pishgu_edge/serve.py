@@ -33,8 +33,6 @@ import dataclasses
 import json
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-import numpy as np
-
 from . import serve_limits as limits
 from . import serve_streams as streams
 from .checks import FrameChecks
@@ -58,29 +56,20 @@ DEFAULT_MAX_BATCH_SIZE = 32
 DEFAULT_BATCH_WAIT_MS = 5.0
 # Subjects per request: far above a camera's frame, far below what would stall a replica's batch.
 MAX_SUBJECTS = 20_000
-# Requests of more subjects than this run in the model worker's second lane, one at a time, beside the batches of
-# small ones (a 20,000-subject frame takes about a second of model time here).
+# Requests of more subjects than this run in the replica's large worker (its own process), one at a time, beside
+# the batches of small ones (a 20,000-subject frame takes about a second of model time here); so do /predict
+# bodies past limits.LARGE_BODY_BYTES, whole.
 LARGE_REQUEST_SUBJECTS = 1_000
 # Requests waiting at each proxy when every replica is busy; beyond them: 503 with Retry-After. Small on
 # purpose: a request that would wait seconds is better told to come back (the p99 stays bounded).
 DEFAULT_MAX_QUEUED = 64
-RETRY_AFTER_S = 1.0
-BATCH_SIZE_HEADER = "x-pishgu-batch-size"
+RETRY_AFTER_S = float(limits.RETRY_AFTER_S)
+BATCH_SIZE_HEADER = limits.BATCH_SIZE_HEADER
 
 
 def _subjects(frames: Sequence[Any]) -> int:
-    """Subjects of a handle call's frames, for choosing the worker's lane."""
+    """Subjects of a handle call's frames, for choosing the worker."""
     return sum(map(limits.count_subjects, frames))
-
-
-def _as_frame(frame: Any, t_in: int) -> Any:
-    return np.zeros((0, t_in, 2)) if isinstance(frame, list) and not frame else frame
-
-
-def _to_json(result: Any) -> Any:
-    if isinstance(result, Mapping):
-        return {str(track_id): future for track_id, future in result.items()}
-    return result
 
 
 def _answer(payload: Any, status: int = 200, headers: Optional[Mapping[str, str]] = None) -> Response:
@@ -93,11 +82,8 @@ def _raw_answer(body: bytes, status: int = 200, headers: Optional[Mapping[str, s
 
 
 def _error(error: BaseException) -> Response:
-    headers = getattr(error, "headers", None) or {}
-    status = limits.error_status(error)
-    if status == 503:
-        headers = dict(headers, **{"Retry-After": str(int(RETRY_AFTER_S))})
-    return _answer({"error": limits.error_text(error)}, status, headers)
+    status, payload, headers = limits.error_answer(error)
+    return _answer(payload, status, headers)
 
 
 @serve.deployment(name="pishgu")
@@ -199,26 +185,30 @@ class PishguDeployment:
             limits.check_token(request.headers, self._token)
             if path == "/model":
                 return _answer(self._card)
-            document = await limits.parse_body(request, self._max_body, self._body_timeout, share)
+            body = await limits.read_body(request, self._max_body, self._body_timeout, share)
+            if path == "/predict" and len(body) > limits.LARGE_BODY_BYTES:  # read, predicted, written elsewhere
+                status, answer, headers = await self._worker.answer_body(body)
+                return _raw_answer(answer, status, headers)
+            document = await limits.parse_read_body(body)
             if path == "/streams":
                 answers = await self._streams.update(streams.parse_cameras(document, MAX_SUBJECTS), encoded=True)
                 return _raw_answer(b'{"model":%s,"cameras":{%s}}' % (limits.to_json_bytes(self.spec.name), b",".join(
                     limits.to_json_bytes(camera_id) + b":" + answer for camera_id, answer in answers.items())))
             frames, many = limits.frames_of(document, self.spec.t_in)
             large = limits.check_subjects(frames, MAX_SUBJECTS) > LARGE_REQUEST_SUBJECTS
-            frames = [_as_frame(frame, self.spec.t_in) for frame in frames]
+            frames = [limits.as_frame(frame, self.spec.t_in) for frame in frames]
             if large:  # nested lists cost the worker more to unpickle than to predict: send arrays
                 frames = [self._as_array(frame) for frame in frames]
             if many:
                 futures = await self._worker.predict_frames(frames, large=large)
-                return _answer({"model": self.spec.name, "futures": [_to_json(f) for f in futures]})
-            if large:  # the worker's other lane, unbatched: small requests do not wait behind it
+                return _answer({"model": self.spec.name, "futures": [limits.future_json(f) for f in futures]})
+            if large:  # the large worker, unbatched: small requests do not wait behind it
                 (result, error, size), = await self._worker.outcomes(frames, large=True)
             else:
                 result, error, size = await self._predict_batch(frames[0])
             if error is not None:
                 return _error(error)
-            return _answer({"model": self.spec.name, "future": _to_json(result)},
+            return _answer({"model": self.spec.name, "future": limits.future_json(result)},
                            headers={BATCH_SIZE_HEADER: str(size)})
         except Exception as e:  # noqa: BLE001 - every failure of this request is answered as JSON
             return _error(e)

@@ -33,6 +33,13 @@ MAX_FRAMES = 1024
 MAX_CAMERAS = 1024
 #: Bodies larger than this are parsed on a worker thread, not on the replica's event loop.
 PARSE_INLINE_BYTES = 64 * 1024
+#: ``/predict`` bodies larger than this (about 900 subjects of 8 steps) are answered whole by the replica's large
+#: worker, a process of their own: read, parse, predict and write there, so no replica or batch waits on them.
+LARGE_BODY_BYTES = 256 * 1024
+#: Seconds a client is told to wait (Retry-After) before retrying a 503.
+RETRY_AFTER_S = 1
+#: Header of one-frame /predict answers: the size of the batch the frame ran in.
+BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 #: Environment variable that holds the HTTP API's bearer token (optional).
 TOKEN_ENV = "PISHGU_API_TOKEN"
 
@@ -181,8 +188,8 @@ async def read_body(request: Any, max_bytes: int = MAX_BODY_BYTES, timeout_s: fl
         raise RequestError(f"the body did not arrive within {timeout_s:g} s", 408) from None
 
 
-async def parse_body(request: Any, max_bytes: int, timeout_s: float, share: Optional[_Share] = None) -> Any:
-    body = await read_body(request, max_bytes, timeout_s, share)
+async def parse_read_body(body: bytes) -> Any:
+    """`parse_json` of a body read: inline when small, on a worker thread when large."""
     if len(body) <= PARSE_INLINE_BYTES:
         return parse_json(body)
     # a large document takes tens of milliseconds to parse: not on the loop that serves everyone
@@ -245,6 +252,27 @@ def to_json_bytes(payload: Any) -> bytes:
         except (TypeError, orjson.JSONEncodeError):
             pass
     return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_array_as_list).encode()
+
+
+def error_answer(error: BaseException) -> Tuple[int, Dict[str, Any], Dict[str, str]]:
+    """(status, JSON payload, headers) of a failure: its message, and Retry-After on a 503."""
+    headers = dict(getattr(error, "headers", None) or {})
+    status = error_status(error)
+    if status == 503:
+        headers["Retry-After"] = str(RETRY_AFTER_S)
+    return status, {"error": error_text(error)}, headers
+
+
+def as_frame(frame: Any, t_in: int) -> Any:
+    """A request's frame as the Predictor takes it: an empty positions list as a (0, t_in, 2) frame."""
+    return np.zeros((0, t_in, 2)) if isinstance(frame, list) and not frame else frame
+
+
+def future_json(result: Any) -> Any:
+    """A prediction as the answer writes it: a tracks answer keyed by the ids as strings."""
+    if isinstance(result, Mapping):
+        return {str(track_id): future for track_id, future in result.items()}
+    return result
 
 
 def count_subjects(frame: Any) -> int:

@@ -188,6 +188,47 @@ def test_one_failing_frame_of_any_kind_fails_alone(predictor):
     np.testing.assert_array_equal(outcomes[3][0], predictor.predict(frames[3]))
 
 
+def test_the_large_worker_answers_a_body_as_the_replica_would(predictor):
+    """LargeWorker.answer_body (no Ray): a whole /predict body read, predicted and written in the worker, with the
+    replica's reader, checks and words; any failure a JSON answer of its own status."""
+    from pishgu_edge.serve_limits import RequestError, parse_json
+    from pishgu_edge.serve_worker import LargeWorker
+
+    worker = LargeWorker.__new__(LargeWorker)
+    worker.predictor, worker.max_subjects = predictor, 50
+    frames = synthetic_frames(get_domain("pedestrian"), [6, 3], np.random.default_rng(4))
+    status, body, headers = worker.answer_body(json.dumps({"positions": frames[0].tolist()}).encode())
+    answer = json.loads(body)
+    assert status == 200 and answer["model"] == predictor.spec.name and headers == {"x-pishgu-batch-size": "1"}
+    np.testing.assert_allclose(answer["future"], predictor.predict(frames[0]), atol=1e-5)
+    status, body, _ = worker.answer_body(json.dumps(
+        {"frames": [frames[1].tolist(), {"a": frames[0][0].tolist()}, []]}).encode())
+    futures = json.loads(body)["futures"]
+    assert status == 200 and len(futures) == 3 and futures[2] == [] and set(futures[1]) == {"a"}
+    np.testing.assert_allclose(futures[0], predictor.predict(frames[1]), atol=1e-5)
+    duplicate = b'{"positions": [], "positions": []}'
+    with pytest.raises(RequestError) as refused:
+        parse_json(duplicate)
+    for bad, code, words in ((duplicate, 400, str(refused.value)),
+                             (json.dumps({"positions": np.zeros((51, 8, 2)).tolist()}).encode(), 400,
+                              "51 subjects in one request exceed the limit of 50"),
+                             (json.dumps({"positions": (frames[0] * np.nan).tolist()}).encode(), 400, "NaN")):
+        status, body, headers = worker.answer_body(bad)
+        assert status == code and words in json.loads(body)["error"], (status, body)
+
+    class OutOfMemory:
+        spec = predictor.spec
+
+        def predict_frames(self, frames, errors="raise"):
+            raise MemoryError("no room")
+
+        predict = predict_frames
+
+    worker.predictor = OutOfMemory()
+    status, body, headers = worker.answer_body(json.dumps({"positions": frames[0].tolist()}).encode())
+    assert status == 503 and headers == {"Retry-After": "1"} and "MemoryError" in json.loads(body)["error"]
+
+
 def test_camera_shard_equals_local_streams_and_announces_lost_state(predictor):
     from pishgu_edge.serve_limits import to_json_bytes
     from pishgu_edge.serve_streams import CameraShard
