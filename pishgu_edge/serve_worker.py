@@ -6,7 +6,7 @@ replica, which is still there to answer, where a replica that died itself would 
 the worker restarts by itself (Ray's actor restarts) for the next batch. The worker is owned by its replica and
 goes with it.
 
-Large requests go to a second worker, `LargeWorker`, in a process of its own (started by the replica's first large
+Large requests go to a second worker, `LargeWorker`, in a process of its own (started by the replica's first
 request), one at a time: the largest bodies
 arrive there unparsed (`LargeWorker.answer_body`), since reading a 20,000-subject frame, making its array and
 writing its answer hold a Python process for about half a second (this host); in the replica, or beside the small
@@ -107,7 +107,9 @@ class WorkerLink:
 
         self._start = start
         self._actor = start(ModelWorker)
-        self._large: Any = None  # started by the first large request: a replica that never sees one never pays
+        # started by the replica's first call, not here: a replica being replaced comes up as fast as before, and
+        # not by the first large request either, which would pay the process's start (about 2 s of a core here)
+        self._large: Any = None
         # the model's card, read by the worker: a model that does not load fails the replica's start here, saying why
         self.spec, error = ray.get(self._actor.spec.remote(), timeout=300)
         if error is not None:
@@ -118,7 +120,7 @@ class WorkerLink:
     async def call(self, method: str, *args: Any, large: bool = False) -> Any:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
 
-        if large and self._large is None:  # no await before this assignment: one start, whoever comes first
+        if self._large is None:  # no await before this assignment: one start, whoever comes first
             self._large = self._start(LargeWorker)
         remote = getattr(self._large if large else self._actor, method)
         try:
