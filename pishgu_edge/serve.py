@@ -1,8 +1,9 @@
 """Many cameras, one model: a Ray Serve deployment of `Predictor` (the optional extra ``serve``).
 
-Each replica has one `Predictor`, in a worker actor of its own (`pishgu_edge.serve_worker`: a lost worker is
-answered as a JSON 503, not as Ray's plain-text 500); concurrent one-frame requests are merged by ``@serve.batch``
-into one `Predictor.predict_frames` call there, never on the replica's event loop. Ways in:
+Each replica runs its model in worker actors of its own (`pishgu_edge.serve_worker`: a lost worker is answered as
+a JSON 503, not as Ray's plain-text 500); concurrent one-frame requests are merged by ``@serve.batch`` into one
+`Predictor.predict_frames` call there, never on the replica's event loop, and large requests go whole to a second
+worker process, so that no small request waits on them. Ways in:
 
 - HTTP JSON: ``POST /predict`` with ``{"positions": [[[x, y], ...], ...]}`` (n subjects of t_in
   positions, oldest first) or ``{"tracks": {id: [[x, y], ...], ...}}`` answers
