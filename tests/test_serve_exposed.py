@@ -371,8 +371,9 @@ def test_many_frames_per_request(service, predictor):
 
 
 def test_a_large_request_does_not_hold_up_small_ones(service, predictor):
-    """A 20,000-subject frame (about a second of model time) runs in the worker's second lane: small frames sent
-    after it are answered while it is still computing, and both are right (the large one to float32 rounding)."""
+    """A 20,000-subject frame (about a second of model time) runs in the replica's large worker (its own process):
+    small frames sent after it are answered while it is still computing, and both are right (the large one to
+    float32 rounding)."""
     port, handle, _ = service
     dom = get_domain("pedestrian")
     large = synthetic_frames(dom, [20_000], np.random.default_rng(8))[0]
