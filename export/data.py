@@ -13,6 +13,8 @@ observed and future positions alike) with torch ops on the batch:
 * optional translation (normal, sigma metres per axis),
 * optional time smoothing of each scene's whole window (observed and future steps, a Gaussian of a random
   width in [0, smooth] steps per scene), so sources annotated with different smoothing look alike,
+* optional time reversal of whole scenes (observed and future steps read backwards, with a probability), so that
+  a source's typical speed changes (slowing down towards signals) are not learnt as a rule of all roads,
 * optional bend (a scene's road axis laid onto a circular arc of a curvature uniform in [-bend, bend] 1/m, every
   subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves,
 * optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
@@ -124,11 +126,12 @@ class Augment:
     noise_corr: float = 0.0  # AR(1) coefficient of the noise along time (0 = white)
     smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
     bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
+    reverse: float = 0.0  # per scene, the probability that its whole window is read backwards in time
 
     @property
     def active(self) -> bool:
         return (self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
-                or self.noise_max > 0 or self.smooth > 0 or self.bend > 0)
+                or self.noise_max > 0 or self.smooth > 0 or self.bend > 0 or self.reverse > 0)
 
     def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
         if not self.active:
@@ -157,6 +160,12 @@ class Augment:
             return torch.einsum("ntj,nij->nti", p - ci, mi) + ti
 
         obs, fut = batch.obs, batch.fut
+        if self.reverse > 0:  # first: everything after sees the reversed scene as any other
+            n_obs = obs.shape[1]
+            backwards = (torch.rand(s, generator=g, dtype=dtype) < self.reverse)[fi]
+            whole = torch.cat([obs, fut], 1)
+            whole = torch.where(backwards[:, None, None], whole.flip(1), whole)
+            obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         if self.bend > 0:  # before the rotation: the arc's axis is the scene's own direction of travel
             curvature = (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.bend
             travel = fut[:, -1] - obs[:, 0]

@@ -335,3 +335,23 @@ def test_bend_lays_straight_lanes_onto_arcs():
     turn = whole[:, 2:] - 2 * whole[:, 1:-1] + whole[:, :-2]
     assert float(turn.norm(dim=-1).min()) > 1e-4  # bent, all along
     assert not torch.allclose(a.obs, b.obs) and torch.isfinite(whole).all()
+
+
+def test_reversal_reads_whole_scenes_backwards():
+    from export.data import Batch
+
+    t = torch.arange(40, dtype=torch.float32)[:, None]
+    braking = torch.cat([20 * t - 0.2 * t * t, torch.zeros_like(t)], 1)  # slows down along +x
+    tracks = torch.stack([braking, braking + torch.tensor([0.0, 3.5])])
+    b = Batch(tracks[:, :15], tracks[:, 15:], torch.tensor([0, 1]), 2)
+    assert Augment(rotate=False, reflect=False, reverse=0.0)(b) is b
+    whole = torch.cat([b.obs, b.fut], 1)
+    a = Augment(rotate=False, reflect=False, reverse=1.0)(b, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(torch.cat([a.obs, a.fut], 1), whole.flip(1))  # every scene, each track whole
+    step = a.fut[:, 1:] - a.fut[:, :-1]
+    assert (step[..., 0] < 0).all() and (step[:, 1:, 0].abs() > step[:, :-1, 0].abs()).all()  # speeding up now
+    mixed = [Augment(rotate=False, reflect=False, reverse=0.5)(b, torch.Generator().manual_seed(k)) for k in range(40)]
+    flipped = [bool(torch.equal(m.obs[i], whole.flip(1)[i, :15])) for m in mixed for i in range(2)]
+    assert 20 < sum(flipped) < 60  # about half the scenes
+    with pytest.raises(ValueError, match="aug_reverse"):
+        train.TrainOptions(aug_reverse=1.5)
