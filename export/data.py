@@ -159,9 +159,8 @@ class Augment:
         def apply(p):  # p (n, T, 2); row vectors: p' = (p - c) M^T + c + shift
             return torch.einsum("ntj,nij->nti", p - ci, mi) + ti
 
-        obs, fut = batch.obs, batch.fut
+        obs, fut, n_obs = batch.obs, batch.fut, batch.obs.shape[1]
         if self.reverse > 0:  # first: everything after sees the reversed scene as any other
-            n_obs = obs.shape[1]
             backwards = (torch.rand(s, generator=g, dtype=dtype) < self.reverse)[fi]
             whole = torch.cat([obs, fut], 1)
             whole = torch.where(backwards[:, None, None], whole.flip(1), whole)
@@ -173,14 +172,13 @@ class Augment:
             weight = travel.norm(dim=1)  # the axis up to sign: opposite lanes agree on it
             axis = 0.5 * torch.atan2(torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.sin(doubled)),
                                      torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.cos(doubled)))
-            n_obs = obs.shape[1]
             whole = bend_onto_arc(torch.cat([obs, fut], 1), centre[fi], axis[fi], curvature[fi])
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         obs, fut = apply(obs), apply(fut)
         if self.smooth > 0:
             width = torch.rand(s, generator=g, dtype=dtype)[fi] * self.smooth
             whole = smooth_in_time(torch.cat([obs, fut], 1), width, math.ceil(3 * self.smooth))
-            obs, fut = whole[:, :obs.shape[1]], whole[:, obs.shape[1]:]
+            obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         if self.noise > 0 or self.noise_max > 0:
             sigma = self.noise + torch.rand(s, generator=g, dtype=dtype)[fi] * self.noise_max
             obs = obs + jitter(obs.shape, self.noise_corr, g, dtype) * sigma[:, None, None]

@@ -202,14 +202,14 @@ class PishguDeployment:
                 frames = [self._as_array(frame) for frame in frames]
             if many:
                 futures = await self._worker.predict_frames(frames, large=large)
-                return _answer({"model": self.spec.name, "futures": [limits.future_json(f) for f in futures]})
+                return _answer(limits.predict_payload(self.spec.name, futures, True))
             if large:  # the large worker, unbatched: small requests do not wait behind it
                 (result, error, size), = await self._worker.outcomes(frames, large=True)
             else:
                 result, error, size = await self._predict_batch(frames[0])
             if error is not None:
                 return _error(error)
-            return _answer({"model": self.spec.name, "future": limits.future_json(result)},
+            return _answer(limits.predict_payload(self.spec.name, result, False),
                            headers={BATCH_SIZE_HEADER: str(size)})
         except Exception as e:  # noqa: BLE001 - every failure of this request is answered as JSON
             return _error(e)

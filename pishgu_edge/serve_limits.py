@@ -112,8 +112,9 @@ def _fast_parse(body: bytes) -> Any:
 
 
 def parse_json(body: bytes) -> Any:
-    """The decoded body; RequestError (400) for anything but one strict JSON document. A large positions frame is
-    read by orjson (half the time of the standard reader); anything it cannot vouch for by the strict reader."""
+    """The decoded body; RequestError (400) for anything but one strict JSON document. A large body (a positions
+    frame, a gateway's cameras) is read by orjson (a third to half the time of the standard reader); anything it
+    cannot vouch for by the strict reader."""
     if len(body) > PARSE_INLINE_BYTES:
         document = _fast_parse(body)
         if document is not _MISSING:
@@ -268,11 +269,18 @@ def as_frame(frame: Any, t_in: int) -> Any:
     return np.zeros((0, t_in, 2)) if isinstance(frame, list) and not frame else frame
 
 
-def future_json(result: Any) -> Any:
+def _future_json(result: Any) -> Any:
     """A prediction as the answer writes it: a tracks answer keyed by the ids as strings."""
     if isinstance(result, Mapping):
         return {str(track_id): future for track_id, future in result.items()}
     return result
+
+
+def predict_payload(model: str, result: Any, many: bool) -> Dict[str, Any]:
+    """The answer of a ``POST /predict``: one frame's future, or (`many`) every frame's."""
+    if many:
+        return {"model": model, "futures": [_future_json(future) for future in result]}
+    return {"model": model, "future": _future_json(result)}
 
 
 def count_subjects(frame: Any) -> int:

@@ -78,13 +78,12 @@ class LargeWorker(ModelWorker):
                 futures, error = self.predict_frames(frames)
                 if error is not None:
                     raise error
-                payload = {"model": spec.name, "futures": [limits.future_json(f) for f in futures]}
-                return 200, limits.to_json_bytes(payload), {}
+                return 200, limits.to_json_bytes(limits.predict_payload(spec.name, futures, True)), {}
             (result, error, size), = self.outcomes(frames)
             if error is not None:
                 raise error
-            payload = {"model": spec.name, "future": limits.future_json(result)}
-            return 200, limits.to_json_bytes(payload), {limits.BATCH_SIZE_HEADER: str(size)}
+            return (200, limits.to_json_bytes(limits.predict_payload(spec.name, result, False)),
+                    {limits.BATCH_SIZE_HEADER: str(size)})
         except Exception as e:  # noqa: BLE001 - every failure of this request is answered as JSON
             status, payload, headers = limits.error_answer(e)
             return status, limits.to_json_bytes(payload), headers
