@@ -126,6 +126,7 @@ class Augment:
     noise_corr: float = 0.0  # AR(1) coefficient of the noise along time (0 = white)
     smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
     bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
+    bend_share: float = 1.0  # the probability that a scene is bent at all (the rest keep their straight roads)
     reverse: float = 0.0  # per scene, the probability that its whole window is read backwards in time
 
     @property
@@ -167,6 +168,8 @@ class Augment:
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         if self.bend > 0:  # before the rotation: the arc's axis is the scene's own direction of travel
             curvature = (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.bend
+            if self.bend_share < 1:  # drawn only then, so recipes without it keep their random stream
+                curvature = curvature * (torch.rand(s, generator=g, dtype=dtype) < self.bend_share).to(dtype)
             travel = fut[:, -1] - obs[:, 0]
             doubled = torch.atan2(2 * travel[:, 0] * travel[:, 1], travel[:, 0] ** 2 - travel[:, 1] ** 2)
             weight = travel.norm(dim=1)  # the axis up to sign: opposite lanes agree on it

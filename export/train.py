@@ -80,6 +80,8 @@ class TrainOptions:
         "per scene, Gaussian time smoothing of the whole window, width uniform in [0, this] steps"))
     aug_bend: float = field(default=0.0, metadata=field_help(
         "per scene, the road laid onto an arc of curvature uniform in [-this, this] 1/m (curves from straight roads)"))
+    aug_bend_share: float = field(default=1.0, metadata=field_help(
+        "the probability that a scene is bent by --aug-bend (the others keep their straight roads)"))
     aug_reverse: float = field(default=0.0, metadata=field_help(
         "per scene, the probability of reading its whole window backwards in time (one source's speed changes, "
         "e.g. slowing down towards signals, not learnt as a rule)"))
@@ -105,8 +107,9 @@ class TrainOptions:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_scenes < 1 or not self.lr > 0 or self.threads < 1:
             raise ValueError("epochs, batch_scenes and threads must be >= 1 and lr > 0")
-        if not 0 <= self.aug_reverse <= 1:
-            raise ValueError(f"aug_reverse is a probability in [0, 1], got {self.aug_reverse}")
+        for name in ("aug_reverse", "aug_bend_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} is a probability in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.val_noise < math.inf:
             raise ValueError(f"val_noise must be a finite sigma >= 0, got {self.val_noise}")
         if not 0 <= self.ema < 1:
@@ -124,7 +127,7 @@ class TrainOptions:
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
                        noise_corr=self.aug_noise_corr, smooth=self.aug_smooth, bend=self.aug_bend,
-                       reverse=self.aug_reverse)
+                       bend_share=self.aug_bend_share, reverse=self.aug_reverse)
 
 
 # --------------------------------------------------------------------------------------------

@@ -337,6 +337,30 @@ def test_bend_lays_straight_lanes_onto_arcs():
     assert not torch.allclose(a.obs, b.obs) and torch.isfinite(whole).all()
 
 
+
+def test_bend_share_leaves_the_other_scenes_straight():
+    from export.data import Batch
+
+    t = torch.arange(40, dtype=torch.float32)[:, None]
+    lane = torch.cat([1.2 * t, torch.zeros_like(t)], 1)
+    scenes = torch.stack([lane + torch.tensor([0.0, 50.0 * k]) for k in range(200)])  # one straight car per scene
+    b = Batch(scenes[:, :15], scenes[:, 15:], torch.arange(200), 200)
+    whole = torch.cat([b.obs, b.fut], 1)
+
+    def bent(share):
+        a = Augment(rotate=False, reflect=False, bend=0.01, bend_share=share)(b, torch.Generator().manual_seed(1))
+        turn = torch.cat([a.obs, a.fut], 1)
+        turn = turn[:, 2:] - 2 * turn[:, 1:-1] + turn[:, :-2]
+        return turn.norm(dim=-1).amax(1) > 1e-5
+
+    assert int(bent(1.0).sum()) == 200 and int(bent(0.0).sum()) == 0
+    assert 40 < int(bent(0.3).sum()) < 80  # about 30 % of the scenes
+    straight = ~bent(0.3)
+    a = Augment(rotate=False, reflect=False, bend=0.01, bend_share=0.3)(b, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(torch.cat([a.obs, a.fut], 1)[straight], whole[straight])  # untouched, not just near
+    with pytest.raises(ValueError, match="aug_bend_share"):
+        train.TrainOptions(aug_bend_share=-0.1)
+
 def test_reversal_reads_whole_scenes_backwards():
     from export.data import Batch
 
