@@ -74,23 +74,32 @@ def parse_cameras(request: Any, max_subjects: int) -> Dict[str, Tuple[float, Dic
     return out
 
 
-def stream_answer(result: Any, new_stream: bool) -> Dict[str, Any]:
-    """The answer of a `StreamResult`: JSON-ready but for ``times`` and each prediction, numpy arrays that
-    `to_json_bytes` writes as lists (orjson writes them without a Python list in between)."""
-    ids = [str(i) for i in result.ids]
+def stream_answer(result: Any, new_stream: bool, ids: Optional[List[str]] = None) -> Dict[str, Any]:
+    """The answer of a `StreamResult` (`ids`: its ids as strings, where the caller has them): JSON-ready but for
+    ``times`` and each prediction, numpy arrays that `to_json_bytes` writes as lists (orjson writes them without a
+    Python list in between)."""
+    ids = [str(i) for i in result.ids] if ids is None else ids
+    coasting = result.coasting
     return {"time": result.time, "times": result.times,
             "predictions": dict(zip(ids, np.ascontiguousarray(result.positions))),
-            "coasting": [i for i, c in zip(ids, result.coasting.tolist()) if c],
+            "coasting": [i for i, c in zip(ids, coasting.tolist()) if c] if coasting.any() else [],
             "restarted": [str(i) for i in result.restarted], "new_stream": new_stream}
 
 
 class _Camera:
-    __slots__ = ("stream", "seen")
+    __slots__ = ("stream", "seen", "_ids")
 
     def __init__(self, stream_options: Mapping[str, Any], predictor: Predictor, pool: SlotPool) -> None:
         spec = predictor.spec  # the shard drives the updates (update_together); predict_fn serves a lone update
         self.stream = TrackStream(predictor.predict, spec.t_in, spec.t_out, spec.fps, pool=pool, **stream_options)
         self.seen = 0.0
+        self._ids: Tuple[Any, List[str]] = ((), [])
+
+    def ids_as_text(self, ids: Tuple[Any, ...]) -> List[str]:
+        """A result's ids as the answer's strings; a stream hands back the same tuple while its tracks stay."""
+        if ids is not self._ids[0]:
+            self._ids = (ids, [str(i) for i in ids])
+        return self._ids[1]
 
 
 class CameraShard:
@@ -139,11 +148,11 @@ class CameraShard:
             self._cameras.move_to_end(camera_id)
             work.append((camera_id, camera, new, t, detections))
         results = update_together(self.predictor, [(camera.stream, t, d) for _, camera, _, t, d in work])
-        for (camera_id, _, new, _, _), result in zip(work, results):
+        for (camera_id, camera, new, _, _), result in zip(work, results):
             if isinstance(result, Exception):  # this camera's answer; the others go on
                 answers[camera_id] = {"error": error_text(result), "status": error_status(result), "new_stream": new}
             else:
-                answers[camera_id] = stream_answer(result, new)
+                answers[camera_id] = stream_answer(result, new, camera.ids_as_text(result.ids))
         if encoded:
             return {camera_id: to_json_bytes(answer) for camera_id, answer in answers.items()}
         return answers

@@ -20,7 +20,7 @@ import numpy as np
 from .checks import COORD_LIMIT
 from .track_state import KEPT_DETECTIONS, MAX_STEPS, SNAP, pad_short
 
-__all__ = ["usual_updates", "Waiting"]
+__all__ = ["usual_updates", "accept_together", "Waiting"]
 
 _TIMES = (float, int, np.float64)  # timestamp types whose check is float(t); others take TrackStream's own
 _NUMBERS = frozenset((float, int))
@@ -42,6 +42,34 @@ class Waiting(NamedTuple):
     def accept(self, out: Any) -> Any:
         return self.stream._accept(self.K, self.ready, self.serials, self.windows, self.observed, out, self.time,
                                    self.times)
+
+
+def accept_together(waiting: Sequence[Waiting], futures: Sequence[Any]) -> List[Any]:
+    """Per `Waiting`, what ``w.accept(future)`` returns (or the ModelError it raises), with the checks and the
+    copy of the well-formed float32 predictions made once for all of them (a dozen numpy calls a camera saved);
+    any other prediction goes through its stream's own checks, which word the problem."""
+    out: List[Any] = [None] * len(waiting)
+    fast = [i for i, (w, f) in enumerate(zip(waiting, futures))
+            if type(f) is np.ndarray and f.dtype == np.float32 and f.shape == (w.ready.size, w.stream.t_out, 2)]
+    if fast:
+        flat = np.concatenate([futures[i] for i in fast])
+        finite = np.logical_and.reduce(np.isfinite(flat), axis=(1, 2))
+        offset = 0
+        for i in fast:
+            w = waiting[i]
+            r = w.ready.size
+            if finite[offset:offset + r].all():
+                # each result its own copy: a view would keep every camera's predictions alive while one is cached
+                out[i] = w.stream._accepted(w.K, w.ready, w.serials, w.windows, w.observed,
+                                            flat[offset:offset + r].copy(), w.time, w.times)
+            offset += r
+    for i, w in enumerate(waiting):
+        if out[i] is None:
+            try:
+                out[i] = w.accept(futures[i])
+            except Exception as e:  # noqa: BLE001 - that stream's update answers it
+                out[i] = e
+    return out
 
 
 class _Candidate(NamedTuple):

@@ -9,7 +9,7 @@ from typing import Any, Callable, Dict, Generator, List, Mapping, Sequence, Tupl
 
 import numpy as np
 
-from .stream_batch import Waiting, usual_updates
+from .stream_batch import Waiting, accept_together, usual_updates
 from .stream_result import StreamResult
 
 __all__ = ["update_together", "run_update", "UpdateSteps"]
@@ -73,8 +73,8 @@ def update_together(predictor: Any, updates: Sequence[Tuple[Any, float, Mapping[
                 for (k, steps, _), future in zip(pending, futures):
                     out[k] = _finish(steps, future)
                 pending = []
-                for w, future in zip(waiting, futures[len(futures) - len(waiting):]):
-                    out[w.position] = _or_error(w.accept, future)
+                for w, result in zip(waiting, accept_together(waiting, futures[len(futures) - len(waiting):])):
+                    out[w.position] = result
         finally:
             for _, steps, _ in pending:  # unwinding after an error of predict_frames itself: unlock the streams
                 steps.close()

@@ -9,6 +9,18 @@ from .track_state import NO_SAMPLE
 
 __all__ = ["StreamResult", "retimed"]
 
+_ZEROS: Dict[Any, np.ndarray] = {}
+
+
+def _zeros(n: int, dtype: Any) -> np.ndarray:
+    """A read-only (n,) view of zeros shared by every result (most results' coasting and age: nothing to allocate)."""
+    block = _ZEROS.get(dtype)
+    if block is None or block.size < n:
+        block = np.zeros(max(n, 256, 0 if block is None else 2 * block.size), dtype)
+        block.setflags(write=False)
+        _ZEROS[dtype] = block
+    return block[:n]
+
 
 class StreamResult:
     """The predictions of one update: a small, read-only struct of arrays.
@@ -40,14 +52,21 @@ class StreamResult:
                  positions: np.ndarray, observed: np.ndarray, coasting: Optional[np.ndarray] = None,
                  age: Optional[np.ndarray] = None, restarted: Tuple[Hashable, ...] = ()) -> None:
         n = len(ids)
-        coasting = np.zeros(n, dtype=bool) if coasting is None else coasting
-        age = np.zeros(n) if age is None else age
-        for name, value in (("time", time), ("ids", ids), ("times", times), ("positions", positions),
-                            ("observed", observed), ("coasting", coasting), ("age", age),
-                            ("restarted", restarted), ("_index", None)):
-            object.__setattr__(self, name, value)
+        coasting = _zeros(n, bool) if coasting is None else coasting
+        age = _zeros(n, np.float64) if age is None else age
+        put = object.__setattr__  # (the class refuses setattr: read-only)
+        put(self, "time", time)
+        put(self, "ids", ids)
+        put(self, "times", times)
+        put(self, "positions", positions)
+        put(self, "observed", observed)
+        put(self, "coasting", coasting)
+        put(self, "age", age)
+        put(self, "restarted", restarted)
+        put(self, "_index", None)
         for arr in (times, positions, observed, coasting, age):
-            arr.setflags(write=False)  # (not .flags.writeable = ...: that drifts memory in numpy 2.x)
+            if arr.flags.writeable:  # (setflags, not .flags.writeable = ...: that drifts memory in numpy 2.x)
+                arr.setflags(write=False)
 
     def with_restarted(self, restarted: Tuple[Hashable, ...]) -> "StreamResult":
         """The same predictions (shared, read-only arrays) naming this update's restarted tracks."""

@@ -26,6 +26,12 @@ from .track_state import KEPT_DETECTIONS, MAX_STEPS, NO_SAMPLE, SNAP, SlotPool, 
 
 __all__ = ["TrackStream", "StreamResult", "SlotPool"]
 
+
+def same_serials(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two int64 serial arrays are equal (a byte compare: a tenth of np.array_equal's cost on the few
+    tracks of a camera)."""
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
 PredictFn = Callable[[np.ndarray], Any]
 
 
@@ -307,7 +313,7 @@ class TrackStream:
         ready = np.flatnonzero(mask)
         serials = self._state.serial[ready]
         cache = self._cache
-        if cache is not None and cache[0] == K and np.array_equal(cache[1], serials):
+        if cache is not None and cache[0] == K and same_serials(cache[1], serials):
             return cache[2]
         self._cache = None
         time = self._origin + K / self.fps
@@ -347,6 +353,11 @@ class TrackStream:
             bad = ~np.isfinite(positions).all(axis=(1, 2))
             raise ModelError("predict_fn returned non-finite positions for %d of %d tracks (e.g. %s)"
                              % (int(bad.sum()), r, show(self._state.slot_id[int(ready[np.flatnonzero(bad)[0]])])))
+        return self._accepted(K, ready, serials, windows, observed, positions, time, times)
+
+    def _accepted(self, K: int, ready: np.ndarray, serials: np.ndarray, windows: np.ndarray, observed: np.ndarray,
+                  positions: np.ndarray, time: float, times: np.ndarray) -> StreamResult:
+        """The result of checked predictions: `positions`, float32 (r, t_out, 2), finite, this stream's own."""
         if self.retime:
             self._state.pred_k[ready] = K
             self._state.pred_serial[ready] = serials
@@ -354,7 +365,7 @@ class TrackStream:
             self._state.pred_path[ready, 0] = windows[:, -1]
             self._state.pred_path[ready, 1:] = positions
         prev = self._cache_ids
-        if prev is not None and np.array_equal(prev[0], serials):
+        if prev is not None and same_serials(prev[0], serials):
             ids = prev[1]  # the same tracks as last frame (the usual case): reuse the tuple
         else:
             # tuple(list), not tuple(generator): the latter grows by realloc, which strands one

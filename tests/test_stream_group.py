@@ -237,3 +237,41 @@ def test_a_pool_under_churn_keeps_ranges_apart_and_reuses_them(predictor):
         peak = max(peak, live)
         assert pool.top <= 2 * peak
     assert state(pooled) == state(plain)
+
+
+def test_pooled_predictions_are_checked_per_stream_as_plain_ones(predictor):
+    """The usual lane checks all well-formed predictions at once (`stream_batch.accept_together`): a non-finite
+    row, a wrong shape, another dtype or an exception still fail (or pass) only their own stream, worded as a plain
+    stream words them, and every result owns its read-only predictions."""
+    from pishgu_edge.tracks import SlotPool
+
+    class Faulty(Extrapolating):
+        faults = False
+
+        def predict_frames(self, frames, errors="raise"):
+            out = [self.predict(f) for f in frames]
+            if self.faults:
+                out[1] = out[1].copy()
+                out[1][0, 3, 0] = np.nan  # one row of one camera
+                out[2] = out[2][:, :5]  # a wrong shape
+                out[3] = out[3].astype(np.float64)  # readable: accepted as float32
+                out[4] = ModelError("model exploded")
+            return out
+
+    pool, model = SlotPool(), Faulty()
+    pooled = [predictor.stream(pool=pool) for _ in range(6)]
+    plain = [predictor.stream() for _ in range(6)]
+    for frame in range(0, 80, 4):  # 2.5 Hz: the usual lane
+        t = frame / 10.0
+        updates = [walkers(c, frame, n=2 + c) for c in range(6)]
+        model.faults = frame >= 60
+        got = update_together(model, [(s, t, d) for s, d in zip(pooled, updates)])
+        want = update_together(model, [(s, t, d) for s, d in zip(plain, updates)])
+        for a, b in zip(got, want):
+            assert same_result(a, b), (frame, a, b)
+    assert "non-finite positions for 1 of 3 tracks" in str(got[1]) and "shape (4, 5, 2)" in str(got[2])
+    assert "model exploded" in str(got[4]) and all(isinstance(got[c], ModelError) for c in (1, 2, 4))
+    fine = [got[c] for c in (0, 3, 5)]
+    assert all(r.positions.dtype == np.float32 and not r.positions.flags.writeable for r in fine)
+    assert not any(np.shares_memory(a.positions, b.positions) for a in fine for b in fine if a is not b)
+    assert state(pooled) == state(plain)
