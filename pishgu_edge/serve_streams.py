@@ -27,13 +27,13 @@ import numbers
 import time
 import uuid
 import zlib
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .errors import PishguError
 from .predictor import Predictor
-from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text, to_json_bytes
+from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text, orjson, to_json_bytes
 from .stream_group import update_together
 from .tracks import SlotPool, TrackStream
 
@@ -87,19 +87,54 @@ def stream_answer(result: Any, new_stream: bool, ids: Optional[List[str]] = None
 
 
 class _Camera:
-    __slots__ = ("stream", "seen", "_ids")
+    __slots__ = ("stream", "seen", "_ids", "_keys")
 
     def __init__(self, stream_options: Mapping[str, Any], predictor: Predictor, pool: SlotPool) -> None:
         spec = predictor.spec  # the shard drives the updates (update_together); predict_fn serves a lone update
         self.stream = TrackStream(predictor.predict, spec.t_in, spec.t_out, spec.fps, pool=pool, **stream_options)
         self.seen = 0.0
         self._ids: Tuple[Any, List[str]] = ((), [])
+        self._keys: Tuple[Any, List[bytes]] = ((), [])
 
     def ids_as_text(self, ids: Tuple[Any, ...]) -> List[str]:
         """A result's ids as the answer's strings; a stream hands back the same tuple while its tracks stay."""
         if ids is not self._ids[0]:
             self._ids = (ids, [str(i) for i in ids])
         return self._ids[1]
+
+    def ids_as_keys(self, ids: Tuple[Any, ...]) -> List[bytes]:
+        """The same as JSON object keys (``"id":``); orjson's errors (a lone surrogate) propagate."""
+        if ids is not self._keys[0]:
+            self._keys = (ids, [orjson.dumps(i) + b":" for i in self.ids_as_text(ids)])
+        return self._keys[1]
+
+
+def encode_answers(items: Sequence[Tuple[_Camera, Any, bool]]) -> List[bytes]:
+    """Per (camera, StreamResult, new_stream), the bytes ``to_json_bytes(stream_answer(...))`` writes, faster:
+    orjson writes a camera's predictions as one array (it spends more on each small array than on its floats, and
+    the answer's object holds one array per track) and the answer is assembled around them; cameras at one grid
+    instant share their ``times``. A camera whose answer orjson refuses (a lone surrogate in an id) is written as
+    `to_json_bytes` writes it."""
+    if orjson is None:
+        return [to_json_bytes(stream_answer(r, new, camera.ids_as_text(r.ids))) for camera, r, new in items]
+    numpy = orjson.OPT_SERIALIZE_NUMPY
+    times: Dict[bytes, bytes] = {}
+    out = []
+    for camera, r, new in items:
+        try:
+            keys = camera.ids_as_keys(r.ids)
+            rows = orjson.dumps(r.positions, option=numpy)[3:-3].split(b"]],[[") if keys else []  # floats: no brackets
+            raw = r.times.tobytes()
+            if raw not in times:
+                times[raw] = orjson.dumps(r.times, option=numpy)
+            coasting = r.coasting
+            coasting = [i for i, c in zip(camera.ids_as_text(r.ids), coasting.tolist()) if c] if coasting.any() else []
+            out.append(b'{"time":%s,"times":%s,"predictions":{%s},"coasting":%s,"restarted":%s,"new_stream":%s}' % (
+                orjson.dumps(r.time), times[raw], b",".join([k + b"[[" + row + b"]]" for k, row in zip(keys, rows)]),
+                orjson.dumps(coasting), orjson.dumps([str(i) for i in r.restarted]), b"true" if new else b"false"))
+        except (TypeError, orjson.JSONEncodeError):
+            out.append(to_json_bytes(stream_answer(r, new, camera.ids_as_text(r.ids))))
+    return out
 
 
 class CameraShard:
@@ -148,13 +183,19 @@ class CameraShard:
             self._cameras.move_to_end(camera_id)
             work.append((camera_id, camera, new, t, detections))
         results = update_together(self.predictor, [(camera.stream, t, d) for _, camera, _, t, d in work])
+        done: List[Tuple[str, _Camera, Any, bool]] = []
         for (camera_id, camera, new, _, _), result in zip(work, results):
             if isinstance(result, Exception):  # this camera's answer; the others go on
                 answers[camera_id] = {"error": error_text(result), "status": error_status(result), "new_stream": new}
             else:
-                answers[camera_id] = stream_answer(result, new, camera.ids_as_text(result.ids))
+                answers[camera_id] = None  # (its place in the request's order)
+                done.append((camera_id, camera, result, new))
         if encoded:
-            return {camera_id: to_json_bytes(answer) for camera_id, answer in answers.items()}
+            written = dict(zip([c for c, _, _, _ in done], encode_answers([(cam, r, new) for _, cam, r, new in done])))
+            return {camera_id: written[camera_id] if answer is None else to_json_bytes(answer)
+                    for camera_id, answer in answers.items()}
+        for camera_id, camera, result, new in done:
+            answers[camera_id] = stream_answer(result, new, camera.ids_as_text(result.ids))
         return answers
 
 
@@ -228,5 +269,5 @@ def check_stream_options(max_cameras: Any, max_tracks: Any, idle_s: Any) -> None
         raise PishguError(f"stream_idle_s must be a number of seconds > 0, got {idle_s!r}")
 
 
-__all__ = ["CameraShard", "ShardRouter", "parse_cameras", "shard_of", "stream_answer", "DEFAULT_SHARDS",
-           "DEFAULT_MAX_CAMERAS", "DEFAULT_MAX_TRACKS", "DEFAULT_IDLE_S"]
+__all__ = ["CameraShard", "ShardRouter", "encode_answers", "parse_cameras", "shard_of", "stream_answer",
+           "DEFAULT_SHARDS", "DEFAULT_MAX_CAMERAS", "DEFAULT_MAX_TRACKS", "DEFAULT_IDLE_S"]

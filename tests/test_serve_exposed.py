@@ -269,6 +269,34 @@ def test_camera_shard_equals_local_streams_and_announces_lost_state(predictor):
     assert {c: json.loads(a) for c, a in encoded.items()} == json.loads(to_json_bytes(plain))
 
 
+
+def test_a_shards_answers_are_written_as_one_answer_at_a_time_would_be(predictor):
+    """`encode_answers` writes each camera's answer byte for byte as `to_json_bytes(stream_answer(...))` does: int and
+    text ids, no prediction, coasting and restarted tracks, a camera whose tracks change, an id orjson refuses."""
+    from pishgu_edge.serve_limits import to_json_bytes
+    from pishgu_edge.serve_streams import _Camera, encode_answers, stream_answer
+    from pishgu_edge.stream_result import StreamResult
+    from pishgu_edge.tracks import SlotPool
+
+    rng = np.random.default_rng(0)
+    pool = SlotPool()
+    cameras = [_Camera({}, predictor, pool) for _ in range(5)]
+
+    def result(ids, coasting=None, restarted=(), t=1000.4):
+        n = len(ids)
+        return StreamResult(t, tuple(ids), t + np.arange(1, 13) / 2.5,
+                            rng.uniform(-3e3, 3e3, (n, 12, 2)).astype(np.float32), np.full(n, 8), coasting=coasting,
+                            age=None if coasting is None else np.zeros(n), restarted=restarted)
+
+    for ids in (["a", 7, "c"], ["a", 7, "d", "e"]):  # the second round: one camera's tracks changed
+        items = [(cameras[0], result(ids), False), (cameras[1], result([]), True),
+                 (cameras[2], result(["x", "\ud800"], restarted=("x",)), False),
+                 (cameras[3], result(["q", "r"], coasting=np.array([True, False])), True),
+                 (cameras[4], result(["z"], t=17.25), False)]
+        want = [to_json_bytes(stream_answer(r, new, camera.ids_as_text(r.ids))) for camera, r, new in items]
+        assert encode_answers(items) == want
+        assert json.loads(want[0])["predictions"].keys() == {str(i) for i in ids}
+
 # --------------------------------------------------------------------------------------------
 # On a Ray instance of this module's own
 # --------------------------------------------------------------------------------------------
