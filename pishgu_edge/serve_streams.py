@@ -79,11 +79,15 @@ def stream_answer(result: Any, new_stream: bool, ids: Optional[List[str]] = None
     ``times`` and each prediction, numpy arrays that `to_json_bytes` writes as lists (orjson writes them without a
     Python list in between)."""
     ids = [str(i) for i in result.ids] if ids is None else ids
-    coasting = result.coasting
     return {"time": result.time, "times": result.times,
             "predictions": dict(zip(ids, np.ascontiguousarray(result.positions))),
-            "coasting": [i for i, c in zip(ids, coasting.tolist()) if c] if coasting.any() else [],
-            "restarted": [str(i) for i in result.restarted], "new_stream": new_stream}
+            "coasting": _coasting(ids, result.coasting), "restarted": [str(i) for i in result.restarted],
+            "new_stream": new_stream}
+
+
+def _coasting(ids: List[str], coasting: np.ndarray) -> List[str]:
+    """The ids of the coasting tracks (none, but for ``retime`` streams)."""
+    return [i for i, c in zip(ids, coasting.tolist()) if c] if coasting.any() else []
 
 
 class _Camera:
@@ -127,11 +131,10 @@ def encode_answers(items: Sequence[Tuple[_Camera, Any, bool]]) -> List[bytes]:
             raw = r.times.tobytes()
             if raw not in times:
                 times[raw] = orjson.dumps(r.times, option=numpy)
-            coasting = r.coasting
-            coasting = [i for i, c in zip(camera.ids_as_text(r.ids), coasting.tolist()) if c] if coasting.any() else []
             out.append(b'{"time":%s,"times":%s,"predictions":{%s},"coasting":%s,"restarted":%s,"new_stream":%s}' % (
                 orjson.dumps(r.time), times[raw], b",".join([k + b"[[" + row + b"]]" for k, row in zip(keys, rows)]),
-                orjson.dumps(coasting), orjson.dumps([str(i) for i in r.restarted]), b"true" if new else b"false"))
+                orjson.dumps(_coasting(camera.ids_as_text(r.ids), r.coasting)),
+                orjson.dumps([str(i) for i in r.restarted]), b"true" if new else b"false"))
         except (TypeError, orjson.JSONEncodeError):
             out.append(to_json_bytes(stream_answer(r, new, camera.ids_as_text(r.ids))))
     return out

@@ -32,6 +32,7 @@ def same_serials(a: np.ndarray, b: np.ndarray) -> bool:
     tracks of a camera)."""
     return a.shape == b.shape and a.tobytes() == b.tobytes()
 
+
 PredictFn = Callable[[np.ndarray], Any]
 
 
