@@ -112,7 +112,6 @@ class PishguDeployment:
         prefix = context.app_name if context is not None else "local"
         self._streams = streams.ShardRouter(prefix, shards, dict(
             options, model=model, threads=threads, max_speed=max_speed, max_subjects=MAX_SUBJECTS))
-        limits.settle_collector()
 
     def reconfigure(self, config: Mapping[str, Any]) -> None:
         size, wait = _batch_options(config.get("max_batch_size", DEFAULT_MAX_BATCH_SIZE),

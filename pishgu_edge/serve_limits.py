@@ -6,7 +6,6 @@ cannot be written back as UTF-8, nesting too deep), and every answer, errors inc
 """
 import asyncio
 import contextlib
-import gc
 import hmac
 import json
 import os
@@ -39,20 +38,6 @@ PARSE_INLINE_BYTES = 64 * 1024
 LARGE_BODY_BYTES = 256 * 1024
 #: Seconds a client is told to wait (Retry-After) before retrying a 503.
 RETRY_AFTER_S = 1
-#: The collector's first-generation threshold in the service's own processes (CPython's default: 700).
-COLLECTOR_THRESHOLD = 10_000
-
-
-def settle_collector() -> None:
-    """Called once by each process of the service when it has started (a replica, a shard, a model worker).
-
-    A request allocates thousands of containers (its parsed JSON, its answers) and frees them itself; at CPython's
-    threshold of 700 the collector ran on nearly every request, and its full passes walked every object Ray, numpy
-    and onnxruntime had created (a shard: 2,400 passes and 18 pauses of 10-35 ms in 150 updates of 500 cameras).
-    The objects alive at start-up are moved out of its sight (`gc.freeze`: they are still freed when unreferenced),
-    and the first generation is made large enough that a request's own garbage is gone before it runs."""
-    gc.freeze()
-    gc.set_threshold(COLLECTOR_THRESHOLD, *gc.get_threshold()[1:])
 #: Header of one-frame /predict answers: the size of the batch the frame ran in.
 BATCH_SIZE_HEADER = "x-pishgu-batch-size"
 #: Environment variable that holds the HTTP API's bearer token (optional).

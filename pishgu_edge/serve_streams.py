@@ -20,7 +20,6 @@ shard actor restarted or was re-created after its owner died, the camera was evi
 """
 import asyncio
 import collections
-import gc
 import hashlib
 import json
 import math
@@ -34,7 +33,7 @@ import numpy as np
 
 from .errors import PishguError
 from .predictor import Predictor
-from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text, orjson, settle_collector, to_json_bytes
+from .serve_limits import MAX_CAMERAS, RequestError, error_status, error_text, orjson, to_json_bytes
 from .stream_group import update_together
 from .tracks import SlotPool, TrackStream
 
@@ -143,25 +142,21 @@ def encode_answers(items: Sequence[Tuple[_Camera, Any, bool]]) -> List[bytes]:
 
 class CameraShard:
     """The streams of one shard's cameras and the Predictor that serves them (a Ray actor in the service;
-    a plain object in tests). `update` is called by one request at a time (the actor runs its calls in order).
-    `own_process`: it is a process of its own (the actor), whose collector it may tune (`settle_collector`)."""
+    a plain object in tests). `update` is called by one request at a time (the actor runs its calls in order)."""
 
     def __init__(self, model: str, threads: int = 1, max_speed: Optional[float] = None,
                  max_subjects: int = 20_000, max_cameras: int = DEFAULT_MAX_CAMERAS,
-                 max_tracks: int = DEFAULT_MAX_TRACKS, idle_s: float = DEFAULT_IDLE_S,
-                 own_process: bool = False) -> None:
+                 max_tracks: int = DEFAULT_MAX_TRACKS, idle_s: float = DEFAULT_IDLE_S) -> None:
         self.predictor = Predictor(model, threads=threads, max_speed=max_speed, max_subjects=max_subjects)
         self.max_cameras, self.idle_s = max_cameras, idle_s
         self._stream_options = {"max_tracks": max_tracks, "max_speed": self.predictor.max_speed}
         self._cameras: "collections.OrderedDict[str, _Camera]" = collections.OrderedDict()  # least recent first
         self._pool = SlotPool()  # every camera's tracks in one set of arrays: usual updates in one pass
         self.incarnation = uuid.uuid4().hex[:12]  # tells a restarted shard from the one before
-        if own_process:
-            settle_collector()
 
     def stats(self) -> Dict[str, Any]:
         return {"cameras": len(self._cameras), "incarnation": self.incarnation,
-                "tracks": sum(len(c.stream) for c in self._cameras.values()), "collector": gc.get_threshold()}
+                "tracks": sum(len(c.stream) for c in self._cameras.values())}
 
     def _evict_idle(self, now: float) -> None:
         while self._cameras:
@@ -234,7 +229,7 @@ class ShardRouter:
             # call re-creates it (its cameras are told: new_stream); restarts cover the actor's own death
             actor = self._actor_class.options(
                 name=f"{self._prefix}:{shard}", get_if_exists=True, max_restarts=-1, max_task_retries=0,
-                num_cpus=0, max_concurrency=1, scheduling_strategy="SPREAD").remote(**self._options, own_process=True)
+                num_cpus=0, max_concurrency=1, scheduling_strategy="SPREAD").remote(**self._options)
             self._actors[shard] = actor
         return actor
 

@@ -34,7 +34,6 @@ class ModelWorker:
                                                    max_subjects=max_subjects), None
         except Exception as e:  # noqa: BLE001 - ModelError for a bad file, MemoryError, ...
             self.predictor, self.error = None, e
-        limits.settle_collector()  # always an actor of its own
 
     def spec(self) -> Tuple[Any, Optional[BaseException]]:
         return (None, self.error) if self.predictor is None else (self.predictor.spec, None)

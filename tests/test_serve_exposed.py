@@ -463,8 +463,6 @@ def test_streams_over_http_equal_local_streams_and_shard_loss_is_announced(servi
             assert_same_as_local(answer["cameras"][camera], local[camera].update(t, detections))
     stats = handle.stream_stats.remote().result(timeout_s=TIMEOUT)
     assert sum(s["cameras"] for s in stats) == 6 and all(s["cameras"] for s in stats)  # both shards in use
-    from pishgu_edge.serve_limits import COLLECTOR_THRESHOLD
-    assert all(s["collector"][0] == COLLECTOR_THRESHOLD for s in stats)  # each shard, its own process, settled
     # a shard actor dies: Ray restarts it empty; its cameras are told, the other shard's are not
     shards = sorted((a["name"], a["namespace"]) for a in ray.util.list_named_actors(all_namespaces=True)
                     if a["name"].startswith("pishgu-streams:"))
