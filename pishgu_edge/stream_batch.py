@@ -20,7 +20,7 @@ import numpy as np
 from .checks import COORD_LIMIT
 from .track_state import KEPT_DETECTIONS, MAX_STEPS, SNAP, pad_short
 
-__all__ = ["usual_updates", "accept_together", "Waiting"]
+__all__ = ["usual_updates", "accept_together", "or_error", "Waiting"]
 
 _TIMES = (float, int, np.float64)  # timestamp types whose check is float(t); others take TrackStream's own
 _NUMBERS = frozenset((float, int))
@@ -65,11 +65,16 @@ def accept_together(waiting: Sequence[Waiting], futures: Sequence[Any]) -> List[
             offset += r
     for i, w in enumerate(waiting):
         if out[i] is None:
-            try:
-                out[i] = w.accept(futures[i])
-            except Exception as e:  # noqa: BLE001 - that stream's update answers it
-                out[i] = e
+            out[i] = or_error(w.accept, futures[i])
     return out
+
+
+def or_error(fn: Any, value: Any) -> Any:
+    """``fn(value)``, or the exception it raises: one stream's failure answers that stream alone."""
+    try:
+        return fn(value)
+    except Exception as e:  # noqa: BLE001 - that stream's update answers it
+        return e
 
 
 class _Candidate(NamedTuple):

@@ -9,7 +9,7 @@ from typing import Any, Callable, Dict, Generator, List, Mapping, Sequence, Tupl
 
 import numpy as np
 
-from .stream_batch import Waiting, accept_together, usual_updates
+from .stream_batch import Waiting, accept_together, or_error, usual_updates
 from .stream_result import StreamResult
 
 __all__ = ["update_together", "run_update", "UpdateSteps"]
@@ -85,14 +85,7 @@ def _predict_all(predictor: Any, frames: List[Any]) -> List[Any]:
     try:
         return predictor.predict_frames(frames, errors="return")
     except Exception:  # noqa: BLE001 - the combined call failed (MemoryError, say): each frame alone
-        return [_or_error(predictor.predict, frame) for frame in frames]
-
-
-def _or_error(fn: Any, frame: Any) -> Any:
-    try:
-        return fn(frame)
-    except Exception as e:  # noqa: BLE001 - that stream's update answers it
-        return e
+        return [or_error(predictor.predict, frame) for frame in frames]
 
 
 def _finish(steps: UpdateSteps, future: Any) -> Any:
