@@ -37,6 +37,7 @@ from pishgu_edge.metrics import baseline_names, baseline_predict, parse_baseline
 from pishgu_edge.neighbours import neighbour_lists
 
 FRAMES = ("absolute", "last", "heading")
+POOLS = ("sum", "max")
 
 
 def field_help(text: str, **extra) -> dict:
@@ -65,6 +66,11 @@ class PishguConfig:
         "interaction distance scale R in the model's units (weights exp(-d / R))"))
     interaction_step_scale: float = field(default=1.0, metadata=field_help(
         "factor on the relative last step fed to the interaction term"))
+    # A sum blurs the car ahead into the traffic around it; a per-channel max over the listed neighbours lets
+    # one neighbour (the leader, a merging car) set a feature on its own.
+    interaction_pool: str = field(default="sum", metadata=field_help(
+        "how the interaction term pools its weighted neighbour features: sum, or max (per channel; needs "
+        "neighbour_radius)", choices=POOLS))
     # Locality: with a radius R > 0 the GIN sum and the interaction term run over each subject's
     # max_neighbours nearest others closer than R (pishgu_edge.neighbours), so a subject farther
     # than R has exactly no influence, and cost is linear in n. 0 = the whole frame (the paper's).
@@ -113,6 +119,8 @@ class PishguConfig:
             raise ValueError(f"t_out must be >= 1, got {self.t_out}")
         if self.interaction < 0 or not self.interaction_range > 0 or not self.interaction_step_scale > 0:
             raise ValueError("interaction must be >= 0, interaction_range and interaction_step_scale > 0")
+        if self.interaction_pool not in POOLS or (self.interaction_pool == "max" and not self.neighbour_radius):
+            raise ValueError(f"interaction_pool must be one of {POOLS}; max needs neighbour_radius > 0")
         if self.interaction and self.frame != "heading":
             raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
         if not 0 <= self.residual_scale <= 1 or (self.residual_scale != 1 and not self.cv_residual):
@@ -429,7 +437,11 @@ class Pishgu(nn.Module):
         local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, 4)
         w = torch.exp(-torch.sqrt(d[:, 0].square().sum(-1) * (r * r) + INTERACTION_TINY) / r)
         phi = F.leaky_relu(self.inter_phi(local), slope) * w[:, None]
-        agg = phi.new_zeros(n, phi.shape[1]).index_add_(0, i, phi)
+        if c.interaction_pool == "max":  # per channel over each subject's neighbours; none listed -> 0
+            agg = phi.new_zeros(n, phi.shape[1]).scatter_reduce(0, i[:, None].expand_as(phi), phi, "amax",
+                                                                 include_self=False)
+        else:
+            agg = phi.new_zeros(n, phi.shape[1]).index_add_(0, i, phi)
         return self.inter_out(F.leaky_relu(self.inter_mid(agg), slope))
 
     def features(self, x, disp):

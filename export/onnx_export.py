@@ -39,6 +39,7 @@ from pishgu_edge.predictor import graph_feed
 from .model import CBAM, INTERACTION_TINY, NOISE_TINY, Pishgu, PishguConfig, conv_rows, line_residual_map
 
 OPSET = 18
+POOL_FLOOR = -1e9  # added to padded neighbours' features before a max: below any real feature
 
 
 class _Graph:
@@ -330,7 +331,15 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY))))
     weight = g.op("Mul", g.op("Unsqueeze", g.op("Exp", g.op("Mul", dist, g.const(np.array(-1.0 / rng)))),
                               g.const([1])), nb.valid)  # (n, 1, K): exp(-d / range), 0 for padding
-    agg = g.op("Squeeze", g.op("MatMul", weight, phi), g.const([1]))  # (n, H): the weighted sum in one product
+    if c.interaction_pool == "max":  # padding pushed far below any feature, and a subject with none gets 0
+        valid = g.op("Transpose", nb.valid, perm=[0, 2, 1])  # (n, K, 1)
+        weighted = g.op("Mul", phi, g.op("Transpose", weight, perm=[0, 2, 1]))
+        masked = g.op("Add", weighted, g.op("Mul", g.op("Sub", g.const(np.array(1.0)), valid),
+                                            g.const(np.array(POOL_FLOOR))))
+        agg = g.op("Mul", g.op("ReduceMax", masked, g.const([1]), keepdims=0),
+                   g.op("ReduceMax", valid, g.const([1]), keepdims=0))  # (n, H)
+    else:
+        agg = g.op("Squeeze", g.op("MatMul", weight, phi), g.const([1]))  # (n, H): the weighted sum in one product
     mid = g.gemm(agg, _np(model.inter_mid.weight).T, _np(model.inter_mid.bias), act="LeakyRelu", alpha=leaky)
     w_out, b_out = _np(model.inter_out.weight).T, _np(model.inter_out.bias)
     return g.gemm(mid, w_out @ into, b_out @ into, name="inter_out")

@@ -92,11 +92,11 @@ def test_interaction_frames_in_a_batch_stay_separate_and_count_parameters():
         base + 5 * h + h * h + h + h * 30 + 30 <= 150_000
 
 
-@pytest.mark.parametrize("interaction", [0, 16])
-def test_a_subject_beyond_the_radius_changes_no_prediction(interaction):
+@pytest.mark.parametrize("interaction,pool", [(0, "sum"), (16, "sum"), (16, "max")])
+def test_a_subject_beyond_the_radius_changes_no_prediction(interaction, pool):
     radius = 5.0
     model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
-                          interaction_range=3.0, neighbour_radius=radius, max_neighbours=8)
+                          interaction_range=3.0, neighbour_radius=radius, max_neighbours=8, interaction_pool=pool)
     rng = np.random.default_rng(2)
     crowd = rng.uniform(0, 6, (6, 1, 2)) + np.cumsum(rng.normal(0, 0.3, (6, 8, 2)), 1)
     last = crowd[:, -1]
@@ -137,3 +137,22 @@ def test_context_needs_the_fully_connected_gin():
     x = torch.zeros(3, 8, 2)
     with pytest.raises(ValueError, match="context"):
         model(x, context=x)
+
+
+def test_a_max_pooled_interaction_term_counts_a_neighbour_once():
+    """A sum counts a duplicated neighbour twice; a per-channel max sees the one neighbour it singles out."""
+    rng = np.random.default_rng(4)
+    x = torch.from_numpy(np.cumsum(rng.normal(0, 0.3, (3, 15, 2)), 1) + np.array([[[0.0, 0.0]], [[3.0, 1.0]],
+                                                                                [[3.0, 1.0]]]))
+    x[2] = x[1]  # subject 2 is an exact copy of subject 1
+    once, twice = torch.tensor([[1, -1], [0, -1], [0, -1]]), torch.tensor([[1, 2], [0, 2], [0, 1]])
+    terms = {}
+    for pool in ("sum", "max"):
+        model = _random_model(t_in=15, t_out=25, frame="heading", cv_residual=True, interaction=16,
+                              interaction_range=10.0, neighbour_radius=30.0, interaction_pool=pool).double()
+        with torch.no_grad():
+            terms[pool] = [model.interaction_term(x, neighbours=nb)[0] for nb in (once, twice)]
+    assert torch.allclose(terms["max"][0], terms["max"][1], atol=1e-12)
+    assert (terms["sum"][0] - terms["sum"][1]).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="max needs neighbour_radius"):
+        PishguConfig.edge(8, 12, interaction=8, interaction_pool="max")
