@@ -75,6 +75,7 @@ def fold_runs(prefix: str) -> dict:
 def table(args) -> int:
     sigmas = args.sigmas or SIGMAS[args.domain]
     runs = fold_runs(args.prefix)
+    earlier = json.loads(args.earlier.read_text())["sets"] if args.earlier else {}
     out = {"prefix": args.prefix, "domain": args.domain, "sigmas": list(sigmas), "sets": {}}
     for held in sorted(runs):
         dom, sets, _ = load_data(args.domain, held, args.data_root)
@@ -82,7 +83,14 @@ def table(args) -> int:
         for sigma in sigmas:
             w = noisy_windows(sets["test"], sigma, seed=0)
             best, baselines = score_baselines(w, dom)
-            rows = []
+            # rows of runs scored before whose folders are gone (the noise and the baselines are seeded, so
+            # their figures stand as they were)
+            before = earlier.get(held, {}).get("sigma", {}).get(str(sigma), {})
+            if before and abs(before["baselines"][best]["ade"] - baselines[best]["ade"]) > 1e-9:
+                raise SystemExit(f"{args.earlier}: {held} at sigma {sigma:g} was scored on other windows "
+                                 f"({best} {before['baselines'][best]['ade']:.6f}, now {baselines[best]['ade']:.6f})")
+            kept = [r for r in before.get("runs", []) if r["seed"] not in {seed for seed, _ in runs[held]}]
+            rows = sorted(kept, key=lambda r: r["seed"])
             for seed, run_dir in sorted(runs[held]):
                 onnx = json.loads((run_dir / "result.json").read_text())["out"]
                 res = evaluate(Predictor(ROOT / onnx if not Path(onnx).is_absolute() else onnx).predict, w, dom)
@@ -142,6 +150,8 @@ def main() -> int:
     p.add_argument("--sigmas", type=float, nargs="+")
     p.add_argument("--data-root", type=Path, default=Path("../shared/data"))
     p.add_argument("--json", type=Path)
+    p.add_argument("--earlier", type=Path, metavar="JSON",
+                   help="a table's JSON whose per-seed rows stand in for runs whose folders are gone")
     p.set_defaults(func=table)
     argv = sys.argv[1:]
     cut = argv.index("--") if "--" in argv else len(argv)
