@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pishgu_edge.metrics import baseline_names, baseline_predict, parse_baseline
+from pishgu_edge.metrics import TURN_TINY, baseline_names, baseline_predict, is_linear, parse_baseline, turn_steps
 from pishgu_edge.neighbours import neighbour_lists
 
 FRAMES = ("absolute", "last", "heading")
@@ -91,7 +91,7 @@ class PishguConfig:
     # The residual is then over a per-subject mix of kinematic predictions that the network weighs (softmax of
     # one linear layer on its last features), e.g. long-window CV for a jittery track, CA on a curve.
     kinematic_choice: str = field(default="", metadata=field_help(
-        "comma list of baselines (pishgu_edge.metrics: cv<k>, ca<k>) whose per-subject softmax mix, chosen by "
+        "comma list of baselines (pishgu_edge.metrics: cv<k>, ca<k>, ct<k>) whose per-subject softmax mix, chosen by "
         "the network, replaces constant velocity under the residual (needs cv_residual; empty = off)"))
     # Behind a tracker the noise level is a property of the camera, not of one track: each subject's residual
     # about a least-squares line through its window, averaged over it and its neighbours (or its frame), tells
@@ -161,6 +161,11 @@ class PishguConfig:
     def choices(self) -> tuple:
         """The baselines of kinematic_choice, in order."""
         return tuple(n.strip() for n in self.kinematic_choice.split(",") if n.strip())
+
+    @property
+    def turn_steps(self) -> tuple:
+        """k of each constant-turn-rate baseline (ct<k>) among the choices, in order."""
+        return tuple(parse_baseline(n)[1] for n in self.choices if not is_linear(n))
 
     @property
     def takes_context(self) -> bool:
@@ -319,7 +324,20 @@ def kinematic_maps(names, t_in: int, t_out: int):
     track), so training and `pishgu-edge eval --baseline` mean the same thing by each name."""
     basis = np.zeros((t_in, t_in, 2))
     basis[np.arange(t_in), np.arange(t_in), 0] = 1.0
-    return torch.tensor(np.stack([baseline_predict(n, basis, t_out)[:, :, 0].T for n in names]), dtype=torch.float32)
+    maps = [baseline_predict(n, basis, t_out)[:, :, 0].T for n in names]
+    return torch.tensor(np.stack(maps) if maps else np.zeros((0, t_out, t_in)), dtype=torch.float32)
+
+
+def turning_offsets(x, k: int, t_out: int):
+    """`pishgu_edge.metrics.constant_turn_rate` of tracks x (n, T_in, 2) whose last position is the origin (the
+    network frame): its future offsets (n, T_out, 2). Not linear in the track, so not one of `kinematic_maps`."""
+    recent, before = (x[:, -1] - x[:, -1 - k]) / k, (x[:, -1 - k] - x[:, -1 - 2 * k]) / k
+    cross = before[:, 0] * recent[:, 1] - before[:, 1] * recent[:, 0]
+    norms = (before.square().sum(-1) * recent.square().sum(-1)).sqrt()
+    omega = 2 * torch.atan(cross / (norms + (before * recent).sum(-1) + TURN_TINY)) / k
+    angle = omega[:, None] * torch.tensor(turn_steps(t_out, k), dtype=x.dtype)  # (n, T)
+    left = torch.stack([-recent[:, 1], recent[:, 0]], -1)
+    return angle.cos().cumsum(1)[..., None] * recent[:, None] + angle.sin().cumsum(1)[..., None] * left[:, None]
 
 
 def heading_axes(positions, tiny: float = 1e-6, steps: int = 1):
@@ -341,9 +359,11 @@ class Pishgu(nn.Module):
         if c.blend_baseline and c.blend_baseline not in baseline_names(t):
             raise ValueError(f"blend_baseline {c.blend_baseline!r} does not fit t_in = {t}; choose from "
                              f"{baseline_names(t)}")
-        if set(c.choices) - set(baseline_names(t)):
-            raise ValueError(f"kinematic_choice {sorted(set(c.choices) - set(baseline_names(t)))} does not fit "
-                             f"t_in = {t}; choose from {baseline_names(t)}")
+        misfits = sorted({n for n in c.choices if n not in baseline_names(t) and not
+                          (not is_linear(n) and 2 * parse_baseline(n)[1] < t)})
+        if misfits:
+            raise ValueError(f"kinematic_choice {misfits} does not fit t_in = {t}; choose from {baseline_names(t)} "
+                             f"or ct<k> with 2 k < {t}")
         self.fc = nn.Linear(4 * t, 8 * t)
         self.conv1 = GIN(8 * t, c.negative_slope)
         self.conv2Da = nn.Conv2d(2, 64, (2, 2), stride=2)
@@ -364,7 +384,8 @@ class Pishgu(nn.Module):
                                  persistent=False)
         if c.kinematic_choice:
             self.choice = nn.Linear(256, len(c.choices))
-            self.register_buffer("kinematics", kinematic_maps(c.choices, t, c.t_out), persistent=False)
+            linear = [n for n in c.choices if is_linear(n)]
+            self.register_buffer("kinematics", kinematic_maps(linear, t, c.t_out), persistent=False)
         if c.blend_baseline:
             self.register_buffer("blend_map", kinematic_maps([c.blend_baseline], t, c.t_out)[0], persistent=False)
 
@@ -485,7 +506,10 @@ class Pishgu(nn.Module):
             steps = torch.arange(1, c.t_out + 1, dtype=x.dtype)[:, None]
             return steps * ((x[:, -1] - x[:, -1 - c.velocity_steps]) / c.velocity_steps)[:, None]
         weights = torch.softmax(self.choice(h[:, 0]), -1)  # (n, C)
-        return torch.einsum("nc,cti,nid->ntd", weights, self.kinematics, x)
+        linear = iter(torch.einsum("cti,nid->cntd", self.kinematics, x))
+        turning = iter(turning_offsets(x, k, c.t_out) for k in c.turn_steps)
+        candidates = torch.stack([next(linear if is_linear(n) else turning) for n in c.choices], 1)  # (n, C, T, 2)
+        return torch.einsum("nc,nctd->ntd", weights, candidates)
 
     def head(self, h):
         """The 1x1 conv on the last one-row map (n, 1, 256) -> future steps (n, T_out, 2)."""

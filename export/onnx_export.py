@@ -34,6 +34,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from pishgu_edge.card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_NAME, OUTPUT_NAME, ModelSpec
+from pishgu_edge.metrics import TURN_TINY, is_linear, turn_steps
 from pishgu_edge.predictor import graph_feed
 
 from .model import CBAM, INTERACTION_TINY, NOISE_TINY, Pishgu, PishguConfig, conv_rows, line_residual_map
@@ -490,13 +491,48 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
     Every candidate is linear in the track, so all of them come from one product of the frame's coordinates
     (C candidates side by side); the softmax weights (n, 1, C) then mix them in one batched product."""
     c = model.config
-    n_out, maps = 2 * c.t_out, _np(model.kinematics)  # (C, T_out, T_in)
-    flat_maps = np.concatenate([np.kron(m.T, np.eye(2)) for m in maps], 1)  # (2 T_in, C * 2 T_out)
-    candidates = g.reshape(g.op("MatMul", frame.src, g.const(frame.pre @ flat_maps, "kinematics")),
-                           [-1, len(maps), n_out])
-    logits = g.gemm(features, _np(model.choice.weight).T, _np(model.choice.bias), name="choice")
+    n_out, maps = 2 * c.t_out, _np(model.kinematics)  # (C linear, T_out, T_in)
+    parts = []
+    if len(maps):
+        flat_maps = np.concatenate([np.kron(m.T, np.eye(2)) for m in maps], 1)  # (2 T_in, C * 2 T_out)
+        parts.append(g.reshape(g.op("MatMul", frame.src, g.const(frame.pre @ flat_maps, "kinematics")),
+                               [-1, len(maps), n_out]))
+    parts += [turning_candidate(g, frame, k, c.t_in, c.t_out) for k in c.turn_steps]
+    candidates = parts[0] if len(parts) == 1 else g.op("Concat", *parts, axis=1)
+    # the candidates come linear ones first; the choice layer's rows follow them (a softmax mix is the same in
+    # any order)
+    order = [i for i, n in enumerate(c.choices) if is_linear(n)] + [i for i, n in enumerate(c.choices)
+                                                                    if not is_linear(n)]
+    logits = g.gemm(features, _np(model.choice.weight)[order].T, _np(model.choice.bias)[order], name="choice")
     weights = g.op("Unsqueeze", g.op("Softmax", logits, axis=-1), g.const([1]))  # (n, 1, C)
     return g.reshape(g.op("MatMul", weights, candidates), [-1, n_out])
+
+
+def turning_candidate(g: _Graph, frame: FrameView, k: int, t: int, t_out: int) -> str:
+    """`turning_offsets` (constant turn rate over k steps) on the network frame's flat track: (n, 1, 2 T_out)."""
+    velocities = np.zeros((2 * t, 4))  # flat @ this = [recent velocity, the one before], k steps each
+    for axis in range(2):
+        last, mid, first = 2 * (t - 1) + axis, 2 * (t - 1 - k) + axis, 2 * (t - 1 - 2 * k) + axis
+        velocities[last, axis], velocities[mid, axis] = 1.0 / k, -1.0 / k
+        velocities[mid, 2 + axis], velocities[first, 2 + axis] = 1.0 / k, -1.0 / k
+    rb = g.op("MatMul", frame.src, g.const(frame.pre @ velocities, "turn_velocities"))  # (n, 4)
+    recent = g.op("Slice", rb, g.const([0]), g.const([2]), g.const([1]))
+    before = g.op("Slice", rb, g.const([2]), g.const([4]), g.const([1]))
+    left = g.op("MatMul", recent, g.const(np.array([[0.0, 1.0], [-1.0, 0.0]]), "to_left"))  # (-ry, rx)
+    cross = g.op("Neg", g.op("ReduceSum", g.op("Mul", before, left), g.const([1]), keepdims=1))  # (n, 1)
+    dot = g.op("ReduceSum", g.op("Mul", before, recent), g.const([1]), keepdims=1)
+    norms = g.op("Sqrt", g.op("Mul", g.op("ReduceSumSquare", before, g.const([1]), keepdims=1),
+                              g.op("ReduceSumSquare", recent, g.const([1]), keepdims=1)))
+    half = g.op("Atan", g.op("Div", cross, g.op("Add", g.op("Add", norms, dot), g.const(np.array(TURN_TINY)))))
+    angle = g.op("MatMul", half, g.const(2.0 / k * turn_steps(t_out, k)[None], "turn_steps"))  # (n, T_out)
+    cumsum = np.triu(np.ones((t_out, t_out)))
+    twice = np.kron(np.eye(t_out), np.ones((1, 2)))  # (T_out, 2 T_out): each step's value on its x and y
+    spread = np.tile(np.eye(2), (1, t_out))  # (2, 2 T_out): a vector's x on every x column, y on every y
+    along = g.op("MatMul", g.op("Cos", angle), g.const(cumsum @ twice, "turn_along"))
+    across = g.op("MatMul", g.op("Sin", angle), g.const(cumsum @ twice, "turn_across"))
+    offsets = g.op("Add", g.op("Mul", along, g.op("MatMul", recent, g.const(spread, "spread_recent"))),
+                   g.op("Mul", across, g.op("MatMul", left, g.const(spread, "spread_left"))))
+    return g.op("Unsqueeze", offsets, g.const([1]))
 
 
 def blend(g: _Graph, model: Pishgu, frame: FrameView, future: str) -> str:

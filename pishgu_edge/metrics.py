@@ -12,8 +12,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["ade", "fde", "rmse_at", "displacement", "constant_velocity", "constant_acceleration", "horizon_step",
-           "baseline_names", "parse_baseline", "baseline_predict", "add_noise"]
+__all__ = ["ade", "fde", "rmse_at", "displacement", "constant_velocity", "constant_acceleration", "constant_turn_rate",
+           "horizon_step", "baseline_names", "parse_baseline", "baseline_predict", "is_linear", "add_noise"]
 
 
 def _pair(pred, true) -> Tuple[np.ndarray, np.ndarray]:
@@ -125,9 +125,47 @@ def constant_acceleration(obs, t_out: int, k: int = 4) -> np.ndarray:
     return (last + t * velocity + 0.5 * t * t * accel).astype(_out_dtype(o))
 
 
-# A user picks one of these without learning anything: CV-k and constant acceleration over k steps.
+TURN_TINY = 1e-9  # (data units per step)^2 in the turn angle's denominator: a standing subject turns by 0
+
+
+def turn_per_step(recent, before, k: int) -> np.ndarray:
+    """The angle per step (radians, left positive) from the mean velocity ``before`` to ``recent`` (..., 2), k steps
+    apart: atan2(cross, dot) / k, written as the half-angle form 2 atan(cross / (|b||r| + dot)) that the ONNX graph
+    computes too (onnx has no atan2)."""
+    cross = before[..., 0] * recent[..., 1] - before[..., 1] * recent[..., 0]
+    dot = (before * recent).sum(-1)
+    norms = np.sqrt((before * before).sum(-1) * (recent * recent).sum(-1))
+    return 2.0 * np.arctan(cross / (norms + dot + TURN_TINY)) / k
+
+
+def turn_steps(t_out: int, k: int) -> np.ndarray:
+    """(T,): how many steps' turn separates future step j's displacement from the mean velocity over the last k
+    steps: a chord points along the tangent at its middle, k / 2 steps back for the mean, j - 1/2 ahead for step j."""
+    return np.arange(1, t_out + 1) - 0.5 + k / 2
+
+
+def constant_turn_rate(obs, t_out: int, k: int = 4) -> np.ndarray:
+    """Constant speed and turn rate from the last observed position: the mean velocities over the last ``k`` steps
+    and the ``k`` before them give the turn per step; every future step keeps the recent speed and turns on by the
+    same angle (a car on a curve or a roundabout). Needs T_in > 2 k. Shapes and dtypes as :func:`constant_velocity`.
+    """
+    o = _observed(obs, t_out, 2 * k + 1, f"constant turn rate over 2 x {k} steps")
+    p = o.astype(np.float64)
+    last = p[..., -1:, :]
+    recent = (last[..., 0, :] - p[..., -1 - k, :]) / k
+    before = (p[..., -1 - k, :] - p[..., -1 - 2 * k, :]) / k
+    omega = turn_per_step(recent, before, k)[..., None]  # (..., 1)
+    angle = omega * turn_steps(t_out, k)  # (..., T): each future step's turn from the recent velocity
+    along, across = np.cumsum(np.cos(angle), -1)[..., None], np.cumsum(np.sin(angle), -1)[..., None]
+    left = np.stack([-recent[..., 1], recent[..., 0]], -1)[..., None, :]
+    return (last + along * recent[..., None, :] + across * left).astype(_out_dtype(o))
+
+
+# A user picks one of these without learning anything: CV-k and constant acceleration over k steps (the reference
+# set of `best`), and constant turn rate over k steps (``ct<k>``, by name: a model may weigh it, and eval scores it).
 CV_STEPS = (1, 2, 4, 8)
 CA_STEPS = (2, 3, 4, 7)
+KINDS = ("cv", "ca", "ct")
 
 
 def baseline_names(t_in: int) -> Tuple[str, ...]:
@@ -139,19 +177,26 @@ def baseline_names(t_in: int) -> Tuple[str, ...]:
 
 
 def parse_baseline(name: str) -> Tuple[str, int]:
-    """(``"cv"`` or ``"ca"``, k) of a baseline name (``cv`` = ``cv1``, ``cv<k>``, ``ca<k>``, k >= 1)."""
+    """(``"cv"``, ``"ca"`` or ``"ct"``, k) of a baseline name (``cv`` = ``cv1``, ``cv<k>``, ``ca<k>``, ``ct<k>``,
+    k >= 1)."""
     kind, steps = str(name)[:2], str(name)[2:]
-    if kind not in ("cv", "ca") or not (steps.isdigit() or (kind == "cv" and not steps)) \
+    if kind not in KINDS or not (steps.isdigit() or (kind == "cv" and not steps)) \
             or (steps and (not steps.isascii() or int(steps) < 1)):
-        raise InputError(f"unknown baseline {name!r}; expected cv, cv<k> or ca<k> with k >= 1, e.g. "
-                         f"{', '.join(baseline_names(15))}")
+        raise InputError(f"unknown baseline {name!r}; expected cv, cv<k>, ca<k> or ct<k> with k >= 1, e.g. "
+                         f"{', '.join(baseline_names(15))}, ct4")
     return kind, int(steps or 1)
+
+
+def is_linear(name: str) -> bool:
+    """Whether the baseline's prediction is a linear map of the track (CV-k and CA-k; constant turn rate is not)."""
+    return parse_baseline(name)[0] != "ct"
 
 
 def baseline_predict(name: str, obs, t_out: int) -> np.ndarray:
     """Prediction of the baseline ``name`` (see :func:`parse_baseline` and :func:`baseline_names`)."""
     kind, k = parse_baseline(name)
-    return constant_velocity(obs, t_out, k) if kind == "cv" else constant_acceleration(obs, t_out, k)
+    predict = {"cv": constant_velocity, "ca": constant_acceleration, "ct": constant_turn_rate}[kind]
+    return predict(obs, t_out, k)
 
 
 def add_noise(obs, sigma: float, seed: int = 0) -> np.ndarray:

@@ -334,3 +334,21 @@ def test_the_documented_noisy_us101_row_reproduces(shared, tmp_path):
     assert res["best_baseline"] == "cv8" and res["samples"] == 1208
     assert (round(res["ade"], 3), round(res["fde"], 3)) == (2.131, 3.953)
     assert (round(res["baseline"]["ade"], 3), round(res["baseline"]["fde"], 3)) == (1.077, 2.288)
+
+
+def test_eval_scores_a_constant_turn_rate_baseline_by_name(tmp_path, capsys):
+    """Walkers on a circle: constant turn rate predicts them, constant velocity does not."""
+    d = tmp_path / "zara1" / "test"
+    d.mkdir(parents=True)
+    rows = []
+    for i in (1, 2):
+        for f in range(30):
+            a = 0.15 * f + i
+            rows.append(f"{f * 10}\t{i}\t{8 * np.cos(a) + 20 * i:.4f}\t{8 * np.sin(a):.4f}\n")
+    (d / "circle.txt").write_text("".join(rows))
+    ade = {}
+    for name in ("ct2", "cv"):
+        out = tmp_path / f"{name}.json"
+        assert _main(["eval", "--baseline", name, "--data", str(d), "--json", str(out)]) == 0
+        ade[name] = json.loads(out.read_text())["ade"]
+    assert ade["ct2"] < 0.05 < 0.3 * ade["cv"]

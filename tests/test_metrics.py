@@ -109,7 +109,25 @@ def test_baselines_are_exact_on_their_own_motion():
     assert baseline_names(15) == ("cv1", "cv2", "cv4", "cv8", "ca2", "ca3", "ca4", "ca7")
 
 
-@pytest.mark.parametrize("name", ["ca", "cv0", "cvx", "best", "cv\u0663", "", "ca-1"])
+@pytest.mark.parametrize("k,turn", [(2, 0.08), (4, -0.05), (7, 0.02)])
+def test_constant_turn_rate_follows_a_circle_and_a_line(k, turn):
+    from pishgu_edge.metrics import baseline_predict, constant_turn_rate
+
+    angle = turn * np.arange(15 + 25)
+    radius = 1.2 / abs(turn)  # 1.2 m per step along the circle
+    circle = (radius * np.stack([np.sin(np.abs(angle)), np.sign(turn) * (1 - np.cos(angle))], -1))[None]
+    pred = constant_turn_rate(circle[:, :15], 25, k)
+    cv = constant_velocity(circle[:, :15], 25, 1)
+    # exact but for the chords' length (k sin(w / 2) / sin(k w / 2) - 1 < 0.3 %)
+    assert np.abs(pred - circle[:, 15:]).max() < 0.003 * 1.2 * 25 < 0.1 * np.abs(cv - circle[:, 15:]).max()
+    line = _track(15)
+    np.testing.assert_allclose(baseline_predict(f"ct{k}", line[:, :15], 25), line[:, 15:], atol=1e-9)
+    np.testing.assert_array_equal(constant_turn_rate(np.zeros((3, 15, 2), np.float32), 25, k), 0.0)
+    with pytest.raises(InputError, match=f"2 x {k}"):
+        constant_turn_rate(np.zeros((1, 2 * k, 2)), 25, k)
+
+
+@pytest.mark.parametrize("name", ["ca", "cv0", "cvx", "best", "cv\u0663", "", "ca-1", "ct", "ct0"])
 def test_unknown_baselines_are_refused(name):
     from pishgu_edge.metrics import baseline_predict
 

@@ -61,6 +61,8 @@ def _trained_looking(config, seed=0):
     PishguConfig.edge(8, 12, interaction=8, speed_floor=0.1, neighbour_radius=4.0, max_neighbours=4,
                       blend_baseline="cv7", blend_weight=0.2),
     PishguConfig(t_in=15, t_out=25, blend_baseline="ca4", blend_weight=0.5),
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,ct4,ca4,ct7", speed_floor=0.2),
+    PishguConfig(frame="last", cv_residual=True, velocity_steps=2, kinematic_choice="ct3"),
     PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4", interaction=8, interaction_pool="max",
                       interaction_range=3.0, noise_context=True, neighbour_radius=4.0, max_neighbours=4),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"

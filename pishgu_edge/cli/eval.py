@@ -87,8 +87,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
                    help="Social-GAN .txt file or folder, the US-101 CSV, or a vehicle .csv file or folder")
     p.add_argument("--baseline", type=_baseline_name, metavar="NAME",
                    help="a kinematic baseline: cv (= cv1, the last step repeated), cv<k> (constant velocity over the "
-                        "last k steps), ca<k> (constant acceleration from the last 2 x k steps), or best (every one "
-                        "the model's T_in allows, the best on this data named in the output); alone it is scored "
+                        "last k steps), ca<k> (constant acceleration from the last 2 x k steps), ct<k> (constant "
+                        "speed and turn rate from the last 2 x k steps), or best (every cv<k> and ca<k> the model's "
+                        "T_in allows, the best on this data named in the output); alone it is scored "
                         "instead of a model, with --model the model is also compared with it")
     p.add_argument("--noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="add seeded Gaussian noise of SIGMA (the data's units, e.g. 0.05 m) to every observed "
@@ -211,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.model is None and args.baseline is None:
-        raise PishguError("give --model NAME_OR_PATH, --baseline NAME (cv, cv<k>, ca<k>, best), or both")
+        raise PishguError("give --model NAME_OR_PATH, --baseline NAME (cv, cv<k>, ca<k>, ct<k>, best), or both")
     if args.plot:
         pyplot()  # fail before the (possibly long) evaluation
     kind = detect_kind(args.data, LABELLED_KINDS)
