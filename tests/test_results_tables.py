@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-RECIPE = "vAA"  # the protocol's choice (benchmarks/ablation.md)
+RECIPE = "vAG"  # the protocol's choice (benchmarks/ablation.md)
 
 
 def _figures():
