@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pishgu_edge.metrics import TURN_TINY, baseline_names, baseline_predict, is_linear, parse_baseline, turn_steps
+from pishgu_edge.metrics import baseline_names, baseline_predict, constant_turn_rate, is_linear, parse_baseline
 from pishgu_edge.neighbours import neighbour_lists
 
 FRAMES = ("absolute", "last", "heading")
@@ -329,15 +329,12 @@ def kinematic_maps(names, t_in: int, t_out: int):
 
 
 def turning_offsets(x, k: int, t_out: int):
-    """`pishgu_edge.metrics.constant_turn_rate` of tracks x (n, T_in, 2) whose last position is the origin (the
-    network frame): its future offsets (n, T_out, 2). Not linear in the track, so not one of `kinematic_maps`."""
-    recent, before = (x[:, -1] - x[:, -1 - k]) / k, (x[:, -1 - k] - x[:, -1 - 2 * k]) / k
-    cross = before[:, 0] * recent[:, 1] - before[:, 1] * recent[:, 0]
-    norms = (before.square().sum(-1) * recent.square().sum(-1)).sqrt()
-    omega = 2 * torch.atan(cross / (norms + (before * recent).sum(-1) + TURN_TINY)) / k
-    angle = omega[:, None] * torch.tensor(turn_steps(t_out, k), dtype=x.dtype)  # (n, T)
-    left = torch.stack([-recent[:, 1], recent[:, 0]], -1)
-    return angle.cos().cumsum(1)[..., None] * recent[:, None] + angle.sin().cumsum(1)[..., None] * left[:, None]
+    """The runtime's own `constant_turn_rate` of tracks x (n, T_in, 2) as future offsets from their last position
+    (n, T_out, 2). Not linear in the track, so not one of `kinematic_maps`; a candidate the network only weighs, so
+    no gradient flows through it."""
+    track = x.detach().cpu().double().numpy()
+    offsets = constant_turn_rate(track, t_out, k) - track[:, -1:]
+    return torch.from_numpy(offsets).to(dtype=x.dtype, device=x.device)
 
 
 def heading_axes(positions, tiny: float = 1e-6, steps: int = 1):
@@ -359,8 +356,8 @@ class Pishgu(nn.Module):
         if c.blend_baseline and c.blend_baseline not in baseline_names(t):
             raise ValueError(f"blend_baseline {c.blend_baseline!r} does not fit t_in = {t}; choose from "
                              f"{baseline_names(t)}")
-        misfits = sorted({n for n in c.choices if n not in baseline_names(t) and not
-                          (not is_linear(n) and 2 * parse_baseline(n)[1] < t)})
+        turning = tuple(f"ct{k}" for k in range(1, (t + 1) // 2))  # like ca<k>, ct<k> needs 2 k < t_in
+        misfits = sorted(set(c.choices) - set(baseline_names(t)) - set(turning))
         if misfits:
             raise ValueError(f"kinematic_choice {misfits} does not fit t_in = {t}; choose from {baseline_names(t)} "
                              f"or ct<k> with 2 k < {t}")

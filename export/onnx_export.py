@@ -488,8 +488,9 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
 def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) -> str:
     """`Pishgu.kinematic_base` with a kinematic choice: (n, 2 T_out) offsets in the network frame.
 
-    Every candidate is linear in the track, so all of them come from one product of the frame's coordinates
-    (C candidates side by side); the softmax weights (n, 1, C) then mix them in one batched product."""
+    The linear candidates (CV-k, CA-k) come from one product of the frame's coordinates (side by side), the
+    constant-turn-rate ones from `turning_candidate`; the softmax weights (n, 1, C) then mix them in one batched
+    product."""
     c = model.config
     n_out, maps = 2 * c.t_out, _np(model.kinematics)  # (C linear, T_out, T_in)
     parts = []
@@ -509,12 +510,10 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
 
 
 def turning_candidate(g: _Graph, frame: FrameView, k: int, t: int, t_out: int) -> str:
-    """`turning_offsets` (constant turn rate over k steps) on the network frame's flat track: (n, 1, 2 T_out)."""
-    velocities = np.zeros((2 * t, 4))  # flat @ this = [recent velocity, the one before], k steps each
-    for axis in range(2):
-        last, mid, first = 2 * (t - 1) + axis, 2 * (t - 1 - k) + axis, 2 * (t - 1 - 2 * k) + axis
-        velocities[last, axis], velocities[mid, axis] = 1.0 / k, -1.0 / k
-        velocities[mid, 2 + axis], velocities[first, 2 + axis] = 1.0 / k, -1.0 / k
+    """`pishgu_edge.metrics.constant_turn_rate` over k steps on the network frame's flat track, as offsets from the
+    last position: (n, 1, 2 T_out)."""
+    recent_map = velocity_map(t, k)  # the mean velocity over the last k steps, and over the k before them
+    velocities = np.concatenate([recent_map, 2 * velocity_map(t, 2 * k) - recent_map], 1)  # (2 T_in, 4)
     rb = g.op("MatMul", frame.src, g.const(frame.pre @ velocities, "turn_velocities"))  # (n, 4)
     recent = g.op("Slice", rb, g.const([0]), g.const([2]), g.const([1]))
     before = g.op("Slice", rb, g.const([2]), g.const([4]), g.const([1]))
