@@ -71,6 +71,12 @@ class PishguConfig:
     interaction_pool: str = field(default="sum", metadata=field_help(
         "how the interaction term pools its weighted neighbour features: sum, or max (per channel; needs "
         "neighbour_radius)", choices=POOLS))
+    # The car ahead in one's own lane is what a driver follows (the probe's leader features). A linear unit cannot
+    # tell "in my lane" (|lateral offset| small) from "beside me", so phi also sees its inputs gated by a lane
+    # window g = max(0, 1 - |lateral offset| / L), and g itself.
+    interaction_lane: float = field(default=0.0, metadata=field_help(
+        "lane half-width L in the model's units: phi also sees [g, g x its inputs], g = max(0, 1 - |lateral "
+        "offset| / L) (0 = off; needs neighbour_radius)"))
     # Locality: with a radius R > 0 the GIN sum and the interaction term run over each subject's
     # max_neighbours nearest others closer than R (pishgu_edge.neighbours), so a subject farther
     # than R has exactly no influence, and cost is linear in n. 0 = the whole frame (the paper's).
@@ -121,6 +127,8 @@ class PishguConfig:
             raise ValueError("interaction must be >= 0, interaction_range and interaction_step_scale > 0")
         if self.interaction_pool not in POOLS or (self.interaction_pool == "max" and not self.neighbour_radius):
             raise ValueError(f"interaction_pool must be one of {POOLS}; max needs neighbour_radius > 0")
+        if self.interaction_lane < 0 or (self.interaction_lane and not (self.interaction and self.neighbour_radius)):
+            raise ValueError("interaction_lane must be >= 0 and needs interaction and neighbour_radius")
         if self.interaction and self.frame != "heading":
             raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
         if not 0 <= self.residual_scale <= 1 or (self.residual_scale != 1 and not self.cv_residual):
@@ -372,7 +380,7 @@ class Pishgu(nn.Module):
         self.conv2Dd = nn.Conv2d(256, 2 * c.t_out, 1)
         if c.interaction:
             h = c.interaction
-            self.inter_phi = nn.Linear(4, h)
+            self.inter_phi = nn.Linear(9 if c.interaction_lane else 4, h)
             self.inter_mid = nn.Linear(h, h)
             self.inter_out = nn.Linear(h, 2 * t)
         if c.noise_context:
@@ -453,6 +461,9 @@ class Pishgu(nn.Module):
         d = (pv[j] - pv[i]).reshape(-1, 2, 2)  # (pairs, [position, step], xy) in world axes
         ui, li = u[i][:, None], left[i][:, None]
         local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, 4)
+        if c.interaction_lane:  # column 1 is the lateral offset / range
+            gate = F.relu(1 - local[:, 1:2].abs() * (r / c.interaction_lane))
+            local = torch.cat([local, gate, gate * local], 1)
         w = torch.exp(-torch.sqrt(d[:, 0].square().sum(-1) * (r * r) + INTERACTION_TINY) / r)
         phi = F.leaky_relu(self.inter_phi(local), slope) * w[:, None]
         if c.interaction_pool == "max":  # per channel over each subject's neighbours; none listed -> 0

@@ -325,6 +325,11 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     to_rt[1, 2], to_rt[1, 1] = 1.0, -1.0  # uy, -uy
     rt = g.reshape(g.op("MatMul", frame.axes, g.const(to_rt, "pair_rot")), [-1, 2, 2])  # (n, 2, 2)
     local = g.reshape(g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), [-1, 4])  # (n K, 4)
+    if c.interaction_lane:  # [local, g, g x local], g = max(0, 1 - |lateral offset| / lane); column 1 = lateral / range
+        lateral = g.op("Abs", g.op("Slice", local, g.const([1]), g.const([2]), g.const([1])))  # (n K, 1)
+        gate = g.op("Relu", g.op("Sub", g.const(np.array(1.0)),
+                                 g.op("Mul", lateral, g.const(np.array(rng / c.interaction_lane)))))
+        local = g.op("Concat", local, gate, g.op("Mul", gate, local), axis=1)  # (n K, 9)
     # one 2-D product with the bias and the activation fused, then back to (n, K, H)
     phi = g.reshape(g.gemm(local, _np(model.inter_phi.weight).T, _np(model.inter_phi.bias), act="LeakyRelu",
                            name="phi", alpha=leaky), [-1, c.max_neighbours, c.interaction])

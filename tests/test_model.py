@@ -92,11 +92,13 @@ def test_interaction_frames_in_a_batch_stay_separate_and_count_parameters():
         base + 5 * h + h * h + h + h * 30 + 30 <= 150_000
 
 
-@pytest.mark.parametrize("interaction,pool", [(0, "sum"), (16, "sum"), (16, "max")])
-def test_a_subject_beyond_the_radius_changes_no_prediction(interaction, pool):
+@pytest.mark.parametrize("interaction,pool,lane", [(0, "sum", 0.0), (16, "sum", 0.0), (16, "max", 0.0),
+                                                   (16, "max", 1.0)])
+def test_a_subject_beyond_the_radius_changes_no_prediction(interaction, pool, lane):
     radius = 5.0
     model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
-                          interaction_range=3.0, neighbour_radius=radius, max_neighbours=8, interaction_pool=pool)
+                          interaction_range=3.0, neighbour_radius=radius, max_neighbours=8, interaction_pool=pool,
+                          interaction_lane=lane)
     rng = np.random.default_rng(2)
     crowd = rng.uniform(0, 6, (6, 1, 2)) + np.cumsum(rng.normal(0, 0.3, (6, 8, 2)), 1)
     last = crowd[:, -1]
@@ -156,3 +158,25 @@ def test_a_max_pooled_interaction_term_counts_a_neighbour_once():
     assert (terms["sum"][0] - terms["sum"][1]).abs().max() > 1e-4
     with pytest.raises(ValueError, match="max needs neighbour_radius"):
         PishguConfig.edge(8, 12, interaction=8, interaction_pool="max")
+
+
+def test_the_lane_window_sees_the_car_ahead_and_not_the_car_beside():
+    """With only phi's lane-gated inputs kept, a car 3 m to the side adds nothing; one 10 m ahead in the lane does."""
+    model = _random_model(t_in=15, t_out=25, frame="heading", cv_residual=True, interaction=16, interaction_range=30.0,
+                          interaction_pool="max", interaction_lane=1.8, neighbour_radius=100.0).double()
+    with torch.no_grad():
+        model.inter_phi.weight[:, :4] = 0.0  # the ungated inputs and the bias off: phi = gate-only part
+        model.inter_phi.bias.zero_()
+    steps = torch.arange(15, dtype=torch.float64)[:, None] * torch.tensor([1.5, 0.0], dtype=torch.float64)
+    ego = steps  # driving along +x at 15 m/s
+    beside, ahead = ego + torch.tensor([0.0, 3.0], dtype=torch.float64), ego + torch.tensor([10.0, 0.2],
+                                                                                         dtype=torch.float64)
+    alone = torch.tensor([[-1]])
+    with torch.no_grad():
+        term = {name: model.interaction_term(torch.stack([ego, other]), neighbours=torch.tensor([[1], [0]]))[0]
+                for name, other in (("beside", beside), ("ahead", ahead))}
+        none = model.interaction_term(ego[None], neighbours=alone)[0]
+    assert torch.allclose(term["beside"], none, atol=1e-12)
+    assert (term["ahead"] - none).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="interaction_lane"):
+        PishguConfig.edge(15, 25, interaction=8, interaction_lane=1.8)
