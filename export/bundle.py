@@ -70,9 +70,8 @@ def bundle(source: Path, name: str, models_dir: Path = MODELS_DIR, lodo: Optiona
     proto = onnx.load(str(source))
     spec = dataclasses.replace(ModelSpec.from_metadata({p.key: p.value for p in proto.metadata_props}, str(source)),
                                name=name)
-    if lodo is not None:  # a general model's record of transfer: held-out data sets, not a test split
-        metrics = {k: v for k, v in spec.metrics.items() if k not in ("test", "cv_test")}
-        spec = dataclasses.replace(spec, metrics={**metrics, "lodo": lodo_metrics(lodo)})
+    if lodo is not None:  # a general model's record of transfer, beside its test split's figures (if it has one)
+        spec = dataclasses.replace(spec, metrics={**spec.metrics, "lodo": lodo_metrics(lodo)})
     target = Path(models_dir) / f"{name}.onnx"
     checkpoint = source.parent / "best.pt" if checkpoint is None else Path(checkpoint)
     if not checkpoint.exists():
