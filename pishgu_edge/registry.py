@@ -22,8 +22,9 @@ def bundled_models() -> Dict[str, Path]:
 
 # Where a domain's default is not the model of its own name: the best general model first. The
 # authors' NGSIM weights only work in their CS-LSTM frame, so `ngsim` means our vehicle models too
-# (`ngsim-paper` by name).
-PREFERRED = {"ngsim": ("vehicle", "us101"), "us101": ("vehicle", "us101"), "vehicle": ("vehicle", "us101"),
+# (`ngsim-paper` by name). `us101` keeps its own model: on US-101's clean test scenarios it beats the
+# general `vehicle` model, which is the one to use behind a tracker or on another road (README).
+PREFERRED = {"ngsim": ("vehicle", "us101"), "us101": ("us101",), "vehicle": ("vehicle", "us101"),
              "pedestrian": ("pedestrian",)}
 
 
