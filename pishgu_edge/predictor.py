@@ -185,7 +185,7 @@ class Predictor:
                        errors: str = "raise") -> List[Any]:
         """Many independent frames at once: one result per frame, each equal to what `predict(frame)` returns to
         float32 rounding (not bit for bit: the frames share one onnxruntime call, whose kernels may group rows
-        differently; measured up to ~1e-6 m).
+        differently; measured up to ~1e-6 m, and ~4e-6 m for `vehicle`, the deepest graph).
 
         Each frame is checked as `predict` checks it (an error names the frame). ``errors="return"``: a frame
         that fails gets in its place the PishguError `predict(frame)` raises, the others are still predicted

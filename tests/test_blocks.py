@@ -78,7 +78,7 @@ def test_a_failing_block_is_a_model_error_and_the_predictor_recovers(ngsim, monk
     assert np.allclose(p.predict(x), ngsim[1].predict(x), atol=1e-3)
 
 
-@pytest.mark.parametrize("name", ["us101", "eth"])
+@pytest.mark.parametrize("name", ["us101", "vehicle", "eth"])
 def test_models_with_a_radius_thread_predict_frames_by_groups_of_frames(name, monkeypatch):
     one, two = Predictor(name), Predictor(name, threads=2)
     x = _frame(one, 200)

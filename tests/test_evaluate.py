@@ -352,3 +352,27 @@ def test_eval_scores_a_constant_turn_rate_baseline_by_name(tmp_path, capsys):
         assert _main(["eval", "--baseline", name, "--data", str(d), "--json", str(out)]) == 0
         ade[name] = json.loads(out.read_text())["ade"]
     assert ade["ct2"] < 0.05 < 0.3 * ade["cv"]
+
+
+def test_the_readmes_us101_test_rows_of_the_bundled_vehicle_models_reproduce(shared, tmp_path):
+    """README, "Behind a tracker": `vehicle` and `us101` on the US-101 test scenarios at 0, 3 and 10 cm against the
+    best baseline, each cell as `pishgu-edge eval --baseline best --noise SIGMA` prints it."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("| US-101 test | clean | 3 cm | 10 cm |\n", 1)[1].split("\n\n", 1)[0].splitlines()[1:]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")[1:]] for line in table}
+    assert set(rows) == {"`vehicle`", "`us101`", "best baseline"}
+    csv_p = shared / "data" / "ngsim_us101_commonroad" / "us101_scenarios.csv"
+    for model in ("vehicle", "us101"):
+        for sigma, documented, base in zip((0.0, 0.03, 0.1), rows[f"`{model}`"], rows["best baseline"]):
+            out = tmp_path / f"{model}{sigma}.json"
+            assert _main(["eval", "--model", model, "--baseline", "best", "--noise", str(sigma), "--data", str(csv_p),
+                          "--json", str(out)]) == 0
+            res = json.loads(out.read_text())
+            ade, fde, b = res["ade"], res["fde"], res["baseline"]
+            assert documented == (f"{ade:.3f} / {fde:.3f} ({(ade / b['ade'] - 1) * 100:+.1f} % / "
+                                  f"{(fde / b['fde'] - 1) * 100:+.1f} %)"), (model, sigma)
+            assert base == f"{res['best_baseline']} {b['ade']:.3f} / {b['fde']:.3f}", sigma
+    assert re.search(r"`vehicle` and `ngsim`", readme)

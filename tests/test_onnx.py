@@ -209,7 +209,7 @@ def test_a_shrunk_residual_moves_the_export_towards_constant_velocity(tmp_path):
     assert np.abs(outputs[1.0] - outputs[0.0]).max() > 1e-2
 
 
-OWN_MODELS = ("us101", "pedestrian", "eth", "hotel", "univ", "zara1", "zara2")
+OWN_MODELS = ("us101", "vehicle", "pedestrian", "eth", "hotel", "univ", "zara1", "zara2")
 
 
 @pytest.mark.parametrize("name", OWN_MODELS)

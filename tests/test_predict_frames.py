@@ -1,4 +1,4 @@
-"""`Predictor.predict_frames`: one result per frame, each what `predict(frame)` gives (to 1e-6), for
+"""`Predictor.predict_frames`: one result per frame, each what `predict(frame)` gives (to float32 rounding), for
 arrays, mappings, empty frames and several bundled models; errors name the frame."""
 import numpy as np
 import pytest
@@ -7,18 +7,24 @@ from pishgu_edge import InputError, Predictor, get_domain, list_models
 from pishgu_edge.timing import synthetic_frames
 
 # Pedestrians in metres (ETH-sized and UCY-sized frames), vehicles (15 -> 25 steps at 10 Hz), pixels.
-MODELS = ("eth", "zara1", "us101", "virat-paper")
+MODELS = ("eth", "zara1", "us101", "vehicle", "virat-paper")
 
 
-def assert_same(got, want):
-    """`got` equals `want` (an array or a {track_id: array} mapping) to 1e-6, keys and shapes included."""
+def assert_same(got, want, atol=1e-6):
+    """`got` equals `want` (an array or a {track_id: array} mapping) to `atol`, keys and shapes included."""
     if isinstance(want, dict):
         assert isinstance(got, dict) and list(got) == list(want)
         for key in want:
-            assert_same(got[key], want[key])
+            assert_same(got[key], want[key], atol)
         return
     assert isinstance(got, np.ndarray) and got.shape == want.shape and got.dtype == want.dtype
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=atol)
+
+
+def rounding(predictor):
+    """1e-6, or 1e-5 for `vehicle` (the kinematic mix, the lane window and the max-pooled neighbour term on top of
+    the GIN): another grouping of rows in one onnxruntime call moves its outputs by up to ~4e-6 m (measured)."""
+    return 1e-5 if predictor.spec.name == "vehicle" else 1e-6
 
 
 def mixed_frames(predictor, seed=0):
@@ -39,7 +45,7 @@ def test_each_frame_equals_its_own_predict(model):
     got = predictor.predict_frames(frames)
     assert len(got) == len(frames)
     for frame, result in zip(frames, got):
-        assert_same(result, predictor.predict(frame))
+        assert_same(result, predictor.predict(frame), rounding(predictor))
     assert got[1].shape == (0, predictor.spec.t_out, 2) and got[5] == {}
 
 
@@ -52,7 +58,7 @@ def test_bundled_local_models_too():
         predictor = Predictor(name)
         frames = mixed_frames(predictor, seed=1)
         for frame, result in zip(frames, predictor.predict_frames(frames)):
-            assert_same(result, predictor.predict(frame))
+            assert_same(result, predictor.predict(frame), rounding(predictor))
 
 
 def test_one_frame_many_times_and_frame_order():
@@ -63,7 +69,7 @@ def test_one_frame_many_times_and_frame_order():
     assert_same(single[0], predictor.predict(frames[3]))
     backwards = predictor.predict_frames(frames[::-1])
     for result, frame in zip(backwards, frames[::-1]):
-        assert_same(result, predictor.predict(frame))
+        assert_same(result, predictor.predict(frame), rounding(predictor))
     repeated = predictor.predict_frames([frames[0]] * 64)
     for result in repeated:
         assert_same(result, predictor.predict(frames[0]))

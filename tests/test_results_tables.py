@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-RECIPE = "vAG"  # the protocol's choice (benchmarks/ablation.md)
+RECIPE = "vAL"  # the protocol's choice (benchmarks/ablation.md), shipped as `vehicle`
 
 
 def _figures():
@@ -44,3 +44,20 @@ def test_the_results_page_table_is_the_json():
     table = page.split("<!-- robust-vehicle:begin -->\n", 1)[1].split("<!-- robust-vehicle:end -->", 1)[0]
     assert table.strip() == lodo.markdown(_figures()).strip()
     assert f"--prefix {RECIPE}-" in page
+
+
+def test_the_bundled_vehicle_card_carries_the_choices_lodo_figures():
+    """`vehicle` is the protocol's choice trained on all sources: its card holds the recipe's held-out figures per
+    source and noise level (mean over seeds, the best baseline beside them), and the US-101 test figures."""
+    from pishgu_edge import Predictor
+
+    card = Predictor("vehicle").spec
+    lodo, out = card.metrics["lodo"], _figures()
+    assert lodo["recipe"] == RECIPE
+    assert "--interaction-lane 1.8" in card.train_command and "--split all" in card.train_command
+    for held, entry in out["sets"].items():
+        for sigma, cell in entry["sigma"].items():
+            got = lodo["sets"][held]["sigma"][sigma]
+            assert got["ade"] == pytest.approx(statistics.mean(r["ade"] for r in cell["runs"]))
+            assert got["best_baseline"]["name"] == cell["best"] and got["seeds"] == [0, 1, 2]
+    assert card.metrics["test"]["samples"] == 1208 and card.metrics["test"]["ade"] < card.metrics["cv_test"]["ade"]

@@ -254,15 +254,16 @@ def test_coasting_stops_at_the_prediction_horizon_and_never_extrapolates():
     assert "a" not in r  # 14 s after its last detection, max_gap 30 s: its prediction ran out at 4.8 s
 
 
-@pytest.mark.parametrize("model", ["eth", "pedestrian", "us101"])
+@pytest.mark.parametrize("model", ["eth", "pedestrian", "us101", "vehicle"])
 def test_a_large_frame_runs_in_row_blocks_with_the_same_result(model, monkeypatch):
     """Frames beyond BLOCK_ROWS run block by block (bounded memory); each block carries its rows' neighbours, so
-    every subject gets what the whole frame gives it (measured bit-equal here; documented to float32 rounding)."""
+    every subject gets what the whole frame gives it (documented to float32 rounding: bit-equal for most models, and
+    for `vehicle` one coordinate in 35,000 one float32 step apart, as another batch size may sum in another order)."""
     import pishgu_edge.predictor as predictor_module
 
     p = Predictor(model)
     rng = np.random.default_rng(1)
-    side = 3000.0 if model == "us101" else 60.0
+    side = 3000.0 if model in ("us101", "vehicle") else 60.0
     steps = np.arange(p.spec.t_in)[None, :, None] * rng.normal(0, 0.4, (700, 1, 2))
     x = (rng.uniform(0, side, (700, 1, 2)) + steps).astype(np.float32)
     x[:40] = x[0]  # a co-located group: its lists point outside most blocks
@@ -270,9 +271,9 @@ def test_a_large_frame_runs_in_row_blocks_with_the_same_result(model, monkeypatc
     frames = [x[:300], x[300:]]
     whole_frames = p.predict_frames(frames)
     monkeypatch.setattr(predictor_module, "BLOCK_ROWS", 37)
-    np.testing.assert_allclose(p.predict(x), whole, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(p.predict(x), whole, rtol=2.5e-7, atol=2e-6)  # 2 float32 steps
     for got, want in zip(p.predict_frames(frames), whole_frames):
-        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+        np.testing.assert_allclose(got, want, rtol=2.5e-7, atol=2e-6)
 
 
 @pytest.mark.parametrize("detection", [(True, 0.5), (0.5, np.bool_(False))])
