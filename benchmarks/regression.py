@@ -12,8 +12,9 @@ processes, which wall time on a shared machine is not). Model and reference alte
 bursts (interleaved rounds) so that machine noise hits both; the figure is the median over rounds
 of the per-round ratio.
 
-Cases (see CASES): the NGSIM paper model on 158-subject frames (the paper's mean) and the ETH paper
-model on 3-subject frames (per-call overhead), both through the public ``Predictor``.
+Cases (see CASES): the NGSIM paper model on 158-subject frames (the paper's mean), the ETH paper
+model on 3-subject frames (per-call overhead) and the default vehicle model (``bench --domain ngsim``'s)
+on 158-subject frames, all through the public ``Predictor``.
 
 Exit status 1 when a case's ratio exceeds its baseline by more than the tolerance (default 30%,
 stored in the baseline), 0 otherwise; a case much faster than its baseline is reported (refresh
@@ -37,7 +38,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 BASELINE = ROOT / "benchmarks" / "latency_baseline.json"
-CASES = {"ngsim-paper@158": ("ngsim-paper", 158, "gemm"), "eth-paper@3": ("eth-paper", 3, "tiny")}
+# `vehicle` is what `pishgu-edge bench --domain ngsim` runs (neighbour lists, lane window, kinematic mix on top of
+# the paper's network): its own case, so a slowdown of those parts shows too.
+CASES = {"ngsim-paper@158": ("ngsim-paper", 158, "gemm"), "eth-paper@3": ("eth-paper", 3, "tiny"),
+         "vehicle@158": ("vehicle", 158, "gemm")}
 TOLERANCE = 0.30
 
 
