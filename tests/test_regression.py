@@ -20,7 +20,7 @@ def test_regression_check_passes_then_fails_on_injected_slowdown(tmp_path):
     made = _run("--baseline", str(baseline), "--update-baseline")
     assert made.returncode == 0, made.stderr
     data = json.loads(baseline.read_text())
-    assert data["tolerance"] == 0.3 and set(data["cases"]) == {"ngsim-paper@158", "eth-paper@3"}
+    assert data["tolerance"] == 0.3 and set(data["cases"]) == {"ngsim-paper@158", "eth-paper@3", "vehicle@158"}
     same = _run("--baseline", str(baseline))
     assert same.returncode == 0, same.stdout + same.stderr
     assert "passed" in same.stdout
@@ -32,7 +32,7 @@ def test_regression_check_passes_then_fails_on_injected_slowdown(tmp_path):
 def test_committed_baseline_is_well_formed():
     data = json.loads((SCRIPT.parent / "latency_baseline.json").read_text())
     assert 0 < data["tolerance"] < 1 and "--update-baseline" in data["how"]
-    for case in ("ngsim-paper@158", "eth-paper@3"):
+    for case in ("ngsim-paper@158", "eth-paper@3", "vehicle@158"):
         assert data["cases"][case]["ratio"] > 0
 
 
