@@ -77,6 +77,11 @@ class PishguConfig:
     interaction_lane: float = field(default=0.0, metadata=field_help(
         "lane half-width L in the model's units: phi also sees [g, g x its inputs], g = max(0, 1 - |lateral "
         "offset| / L) (0 = off; needs neighbour_radius)"))
+    # In stop-and-go traffic a driver reacts to the leader's braking before the gap closes: phi can also see the
+    # neighbour's acceleration relative to the subject's (the change between the last two velocity_steps-step
+    # mean velocities, x interaction_step_scale).
+    interaction_accel: bool = field(default=False, metadata=field_help(
+        "phi also sees the relative acceleration in the heading frame (needs interaction and neighbour_radius)"))
     # Locality: with a radius R > 0 the GIN sum and the interaction term run over each subject's
     # max_neighbours nearest others closer than R (pishgu_edge.neighbours), so a subject farther
     # than R has exactly no influence, and cost is linear in n. 0 = the whole frame (the paper's).
@@ -129,6 +134,9 @@ class PishguConfig:
             raise ValueError(f"interaction_pool must be one of {POOLS}; max needs neighbour_radius > 0")
         if self.interaction_lane < 0 or (self.interaction_lane and not (self.interaction and self.neighbour_radius)):
             raise ValueError("interaction_lane must be >= 0 and needs interaction and neighbour_radius")
+        if self.interaction_accel and not (self.interaction and self.neighbour_radius
+                                           and self.t_in > 2 * self.velocity_steps):
+            raise ValueError("interaction_accel needs interaction, neighbour_radius and t_in > 2 x velocity_steps")
         if self.interaction and self.frame != "heading":
             raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
         if not 0 <= self.residual_scale <= 1 or (self.residual_scale != 1 and not self.cv_residual):
@@ -326,6 +334,11 @@ def velocity(positions, steps: int = 1):
     return (positions[:, -1] - positions[:, -1 - steps]) / steps
 
 
+def acceleration(positions, steps: int = 1):
+    """The last ``steps``-step mean velocity minus the one before it: (n, 2)."""
+    return velocity(positions, steps) - velocity(positions[:, :-steps], steps)
+
+
 def kinematic_maps(names, t_in: int, t_out: int):
     """(C, T_out, T_in): baseline c's future offsets from the last position are maps[c] @ track (per axis), for
     a track whose last position is the origin. Read off the runtime's own baselines (they are linear in the
@@ -380,7 +393,8 @@ class Pishgu(nn.Module):
         self.conv2Dd = nn.Conv2d(256, 2 * c.t_out, 1)
         if c.interaction:
             h = c.interaction
-            self.inter_phi = nn.Linear(9 if c.interaction_lane else 4, h)
+            width = 6 if c.interaction_accel else 4  # [offset, relative step (, relative acceleration)] x (u, left)
+            self.inter_phi = nn.Linear(2 * width + 1 if c.interaction_lane else width, h)
             self.inter_mid = nn.Linear(h, h)
             self.inter_out = nn.Linear(h, 2 * t)
         if c.noise_context:
@@ -452,15 +466,19 @@ class Pishgu(nn.Module):
         n, slope, r = positions.shape[0], c.negative_slope, c.interaction_range
         u, left = heading_axes(positions, steps=c.velocity_steps)
         step = velocity(positions, c.velocity_steps) * c.interaction_step_scale
-        pv = torch.cat([positions[:, -1] / r, step], 1)  # (n, 4)
+        pv = [positions[:, -1] / r, step]
+        if c.interaction_accel:
+            pv.append(acceleration(positions, c.velocity_steps) * c.interaction_step_scale)
+        pv = torch.cat(pv, 1)  # (n, 4 or 6)
+        width = pv.shape[1]
         if neighbours is not None:
             valid = neighbours >= 0
             i, j = torch.arange(n).repeat_interleave(neighbours.shape[1])[valid.reshape(-1)], neighbours[valid]
         else:
             i, j = frame_pairs(n, frame_index, n_frames)
-        d = (pv[j] - pv[i]).reshape(-1, 2, 2)  # (pairs, [position, step], xy) in world axes
+        d = (pv[j] - pv[i]).reshape(-1, width // 2, 2)  # (pairs, [position, step (, acceleration)], xy) in world axes
         ui, li = u[i][:, None], left[i][:, None]
-        local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, 4)
+        local = torch.stack([(d * ui).sum(-1), (d * li).sum(-1)], -1).reshape(-1, width)
         if c.interaction_lane:  # column 1 is the lateral offset / range
             gate = F.relu(1 - local[:, 1:2].abs() * (r / c.interaction_lane))
             local = torch.cat([local, gate, gate * local], 1)

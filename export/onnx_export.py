@@ -209,6 +209,13 @@ def velocity_map(t: int, steps: int) -> np.ndarray:
     return m
 
 
+def acceleration_map(t: int, steps: int) -> np.ndarray:
+    """(2 T_in, 2): flat track @ this = `model.acceleration` over `steps` steps."""
+    m = velocity_map(t, steps)
+    m[: 2 * (t - steps)] -= velocity_map(t - steps, steps)
+    return m
+
+
 def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
     """`Pishgu.to_frame` of the graph input `source` (the positions, or the context subjects)."""
     c, t = model.config, model.config.t_in
@@ -318,18 +325,24 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     d_step = g.op("Sub", g.op("Gather", step, nb.index, axis=0), g.op("Unsqueeze", step, g.const([1])))  # (n, K, 2)
     # [offset / range, relative step] (n, K, 4): the offsets come in exact (runtime, float64), never from
     # differences of absolute positions in float32
-    d = g.op("Concat", g.op("Mul", OFFSETS_NAME, g.const(np.array(1.0 / rng))), d_step, axis=2)
+    parts = [g.op("Mul", OFFSETS_NAME, g.const(np.array(1.0 / rng))), d_step]
+    if c.interaction_accel:
+        acc = g.op("MatMul", frame.flat, g.const(acceleration_map(t, c.velocity_steps) * c.interaction_step_scale,
+                                                 "pair_acc"))  # (n, 2)
+        parts.append(g.op("Sub", g.op("Gather", acc, nb.index, axis=0), g.op("Unsqueeze", acc, g.const([1]))))
+    width = 2 * len(parts)
+    d = g.op("Concat", *parts, axis=2)  # (n, K, 4 or 6)
     # Into i's heading frame: each 2-vector v -> v @ R_i^T, R_i^T = [[ux, -uy], [uy, ux]], one batched product.
     to_rt = np.zeros((2, 4))
     to_rt[0, 0] = to_rt[0, 3] = 1.0  # ux
     to_rt[1, 2], to_rt[1, 1] = 1.0, -1.0  # uy, -uy
     rt = g.reshape(g.op("MatMul", frame.axes, g.const(to_rt, "pair_rot")), [-1, 2, 2])  # (n, 2, 2)
-    local = g.reshape(g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), [-1, 4])  # (n K, 4)
+    local = g.reshape(g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), [-1, width])  # (n K, 4 or 6)
     if c.interaction_lane:  # [local, g, g x local], g = max(0, 1 - |lateral offset| / lane); column 1 = lateral / range
         lateral = g.op("Abs", g.op("Slice", local, g.const([1]), g.const([2]), g.const([1])))  # (n K, 1)
         gate = g.op("Relu", g.op("Sub", g.const(np.array(1.0)),
                                  g.op("Mul", lateral, g.const(np.array(rng / c.interaction_lane)))))
-        local = g.op("Concat", local, gate, g.op("Mul", gate, local), axis=1)  # (n K, 9)
+        local = g.op("Concat", local, gate, g.op("Mul", gate, local), axis=1)  # (n K, 2 width + 1)
     # one 2-D product with the bias and the activation fused, then back to (n, K, H)
     phi = g.reshape(g.gemm(local, _np(model.inter_phi.weight).T, _np(model.inter_phi.bias), act="LeakyRelu",
                            name="phi", alpha=leaky), [-1, c.max_neighbours, c.interaction])

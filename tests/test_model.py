@@ -92,13 +92,14 @@ def test_interaction_frames_in_a_batch_stay_separate_and_count_parameters():
         base + 5 * h + h * h + h + h * 30 + 30 <= 150_000
 
 
-@pytest.mark.parametrize("interaction,pool,lane", [(0, "sum", 0.0), (16, "sum", 0.0), (16, "max", 0.0),
-                                                   (16, "max", 1.0)])
-def test_a_subject_beyond_the_radius_changes_no_prediction(interaction, pool, lane):
+@pytest.mark.parametrize("interaction,pool,lane,accel", [(0, "sum", 0.0, False), (16, "sum", 0.0, False),
+                                                         (16, "max", 0.0, False), (16, "max", 1.0, False),
+                                                         (16, "max", 1.0, True)])
+def test_a_subject_beyond_the_radius_changes_no_prediction(interaction, pool, lane, accel):
     radius = 5.0
     model = _random_model(frame="heading", cv_residual=True, output_activation=False, interaction=interaction,
                           interaction_range=3.0, neighbour_radius=radius, max_neighbours=8, interaction_pool=pool,
-                          interaction_lane=lane)
+                          interaction_lane=lane, interaction_accel=accel)
     rng = np.random.default_rng(2)
     crowd = rng.uniform(0, 6, (6, 1, 2)) + np.cumsum(rng.normal(0, 0.3, (6, 8, 2)), 1)
     last = crowd[:, -1]
@@ -180,3 +181,27 @@ def test_the_lane_window_sees_the_car_ahead_and_not_the_car_beside():
     assert (term["ahead"] - none).abs().max() > 1e-4
     with pytest.raises(ValueError, match="interaction_lane"):
         PishguConfig.edge(15, 25, interaction=8, interaction_lane=1.8)
+
+
+def test_the_acceleration_input_sees_the_leader_brake():
+    """Two leaders at the same spot and speed now, one braking over the window: only with interaction_accel does
+    the neighbour term tell them apart."""
+    t = torch.arange(15, dtype=torch.float64)[:, None]
+    ego = t * torch.tensor([1.5, 0.0], dtype=torch.float64)
+    steady = ego + torch.tensor([20.0, 0.0], dtype=torch.float64)
+    braking = steady.clone()
+    s = t[:, 0] - 14
+    braking[:, 0] = steady[-1, 0] + 1.5 * s - 0.02 * (s * s + s)  # the same last position and last step
+    lists = torch.tensor([[1], [0]])
+    terms = {}
+    for accel in (False, True):
+        model = _random_model(t_in=15, t_out=25, frame="heading", cv_residual=True, interaction=16,
+                              interaction_range=30.0, interaction_pool="max", interaction_accel=accel,
+                              velocity_steps=1, neighbour_radius=100.0).double()
+        with torch.no_grad():
+            terms[accel] = [model.interaction_term(torch.stack([ego, lead]), neighbours=lists)[0]
+                            for lead in (steady, braking)]
+    assert torch.allclose(terms[False][0], terms[False][1], atol=1e-12)
+    assert (terms[True][0] - terms[True][1]).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="interaction_accel"):
+        PishguConfig.edge(15, 25, interaction=8, interaction_accel=True)

@@ -67,10 +67,14 @@ def _trained_looking(config, seed=0):
                       interaction_range=3.0, noise_context=True, neighbour_radius=4.0, max_neighbours=4),
     PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4", interaction=8, interaction_pool="max",
                       interaction_range=3.0, interaction_lane=0.5, neighbour_radius=4.0, max_neighbours=4),
+    PishguConfig.edge(15, 25, velocity_steps=4, interaction=8, interaction_pool="max", interaction_range=3.0,
+                      interaction_lane=0.5, interaction_accel=True, neighbour_radius=4.0, max_neighbours=4),
+    PishguConfig.edge(8, 12, velocity_steps=2, interaction=8, interaction_accel=True, neighbour_radius=4.0,
+                      max_neighbours=6),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
                  f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}-{c.interaction_pool}"
-                 f"-l{c.interaction_lane:g}")
+                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
