@@ -134,9 +134,8 @@ class PishguConfig:
             raise ValueError(f"interaction_pool must be one of {POOLS}; max needs neighbour_radius > 0")
         if self.interaction_lane < 0 or (self.interaction_lane and not (self.interaction and self.neighbour_radius)):
             raise ValueError("interaction_lane must be >= 0 and needs interaction and neighbour_radius")
-        if self.interaction_accel and not (self.interaction and self.neighbour_radius
-                                           and self.t_in > 2 * self.velocity_steps):
-            raise ValueError("interaction_accel needs interaction, neighbour_radius and t_in > 2 x velocity_steps")
+        if self.interaction_accel and not (self.interaction and self.neighbour_radius):
+            raise ValueError("interaction_accel needs interaction and neighbour_radius")
         if self.interaction and self.frame != "heading":
             raise ValueError("interaction needs frame='heading' (offsets are taken in each subject's heading frame)")
         if not 0 <= self.residual_scale <= 1 or (self.residual_scale != 1 and not self.cv_residual):
@@ -393,6 +392,9 @@ class Pishgu(nn.Module):
         self.conv2Dd = nn.Conv2d(256, 2 * c.t_out, 1)
         if c.interaction:
             h = c.interaction
+            if c.interaction_accel and c.t_in <= 2 * c.velocity_steps:  # here: TrainOptions set t_in late
+                raise ValueError(f"interaction_accel needs t_in > 2 x velocity_steps, got {c.t_in} and "
+                                 f"{c.velocity_steps}")
             width = 6 if c.interaction_accel else 4  # [offset, relative step (, relative acceleration)] x (u, left)
             self.inter_phi = nn.Linear(2 * width + 1 if c.interaction_lane else width, h)
             self.inter_mid = nn.Linear(h, h)
