@@ -17,8 +17,9 @@ so one frame never sees another.
 
 Optional (`PishguConfig.interaction` > 0, heading frame only, off by default): a neighbour term
 added to the GIN output, a distance-weighted sum of features of each same-frame neighbour's last
-position and step relative to the subject, in the subject's heading frame. The GIN alone only sums
-neighbours' own-frame features, so it never sees where a neighbour is.
+position and step relative to the subject, in the subject's heading frame (or their per-channel max, which can
+single one neighbour out; optionally through a lane window and with the relative acceleration: the car ahead in
+one's lane). The GIN alone only sums neighbours' own-frame features, so it never sees where a neighbour is.
 
 `PishguConfig.paper()` is faithful to the authors' release (absolute coordinates into fc, step
 displacements with a zero first step, leaky ReLU on the final output); the other options are the
@@ -392,7 +393,8 @@ class Pishgu(nn.Module):
         self.conv2Dd = nn.Conv2d(256, 2 * c.t_out, 1)
         if c.interaction:
             h = c.interaction
-            if c.interaction_accel and c.t_in <= 2 * c.velocity_steps:  # here: TrainOptions set t_in late
+            # checked here, not in the config: TrainOptions builds its config before it knows the data's t_in
+            if c.interaction_accel and c.t_in <= 2 * c.velocity_steps:
                 raise ValueError(f"interaction_accel needs t_in > 2 x velocity_steps, got {c.t_in} and "
                                  f"{c.velocity_steps}")
             width = 6 if c.interaction_accel else 4  # [offset, relative step (, relative acceleration)] x (u, left)

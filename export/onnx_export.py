@@ -323,8 +323,8 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     sel = velocity_map(t, c.velocity_steps) * c.interaction_step_scale  # flat @ sel = velocity x scale
     step = g.op("MatMul", frame.flat, g.const(sel, "pair_step"))  # (n, 2)
     d_step = g.op("Sub", g.op("Gather", step, nb.index, axis=0), g.op("Unsqueeze", step, g.const([1])))  # (n, K, 2)
-    # [offset / range, relative step] (n, K, 4): the offsets come in exact (runtime, float64), never from
-    # differences of absolute positions in float32
+    # [offset / range, relative step (, relative acceleration)] (n, K, 4 or 6): the offsets come in exact (runtime,
+    # float64), never from differences of absolute positions in float32
     parts = [g.op("Mul", OFFSETS_NAME, g.const(np.array(1.0 / rng))), d_step]
     if c.interaction_accel:
         acc = g.op("MatMul", frame.flat, g.const(acceleration_map(t, c.velocity_steps) * c.interaction_step_scale,
