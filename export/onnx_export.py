@@ -209,11 +209,14 @@ def velocity_map(t: int, steps: int) -> np.ndarray:
     return m
 
 
+def earlier_velocity_map(t: int, steps: int) -> np.ndarray:
+    """(2 T_in, 2): flat track @ this = the mean velocity over the `steps` steps before the last `steps`."""
+    return 2 * velocity_map(t, 2 * steps) - velocity_map(t, steps)
+
+
 def acceleration_map(t: int, steps: int) -> np.ndarray:
     """(2 T_in, 2): flat track @ this = `model.acceleration` over `steps` steps."""
-    m = velocity_map(t, steps)
-    m[: 2 * (t - steps)] -= velocity_map(t - steps, steps)
-    return m
+    return velocity_map(t, steps) - earlier_velocity_map(t, steps)
 
 
 def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
@@ -530,8 +533,8 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
 def turning_candidate(g: _Graph, frame: FrameView, k: int, t: int, t_out: int) -> str:
     """`pishgu_edge.metrics.constant_turn_rate` over k steps on the network frame's flat track, as offsets from the
     last position: (n, 1, 2 T_out)."""
-    recent_map = velocity_map(t, k)  # the mean velocity over the last k steps, and over the k before them
-    velocities = np.concatenate([recent_map, 2 * velocity_map(t, 2 * k) - recent_map], 1)  # (2 T_in, 4)
+    # the mean velocity over the last k steps, and over the k before them
+    velocities = np.concatenate([velocity_map(t, k), earlier_velocity_map(t, k)], 1)  # (2 T_in, 4)
     rb = g.op("MatMul", frame.src, g.const(frame.pre @ velocities, "turn_velocities"))  # (n, 4)
     recent = g.op("Slice", rb, g.const([0]), g.const([2]), g.const([1]))
     before = g.op("Slice", rb, g.const([2]), g.const([4]), g.const([1]))
