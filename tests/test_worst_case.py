@@ -271,9 +271,10 @@ def test_a_large_frame_runs_in_row_blocks_with_the_same_result(model, monkeypatc
     frames = [x[:300], x[300:]]
     whole_frames = p.predict_frames(frames)
     monkeypatch.setattr(predictor_module, "BLOCK_ROWS", 37)
-    np.testing.assert_allclose(p.predict(x), whole, rtol=2.5e-7, atol=2e-6)  # 2 float32 steps
+    rtol = 2.5e-7 if model == "vehicle" else 0.0  # 2 float32 steps for vehicle; the others as before
+    np.testing.assert_allclose(p.predict(x), whole, rtol=rtol, atol=2e-6)
     for got, want in zip(p.predict_frames(frames), whole_frames):
-        np.testing.assert_allclose(got, want, rtol=2.5e-7, atol=2e-6)
+        np.testing.assert_allclose(got, want, rtol=rtol, atol=2e-6)
 
 
 @pytest.mark.parametrize("detection", [(True, 0.5), (0.5, np.bool_(False))])
