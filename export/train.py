@@ -198,7 +198,7 @@ OPENACC_TRAIN_SCENES = 700
 OPENACC_VAL_SCENES = 100
 
 
-def _road_parts(root: Path, road: str, dom: Domain) -> Dict[str, Windows]:
+def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENACC_TRAIN_SCENES) -> Dict[str, Windows]:
     """A vehicle source's "train" and "val" parts (for the folds that train on it) and "all" (held out).
 
     US-101: its train / val scenarios (held out: both; its test scenarios are never used here). The arterials:
@@ -213,27 +213,30 @@ def _road_parts(root: Path, road: str, dom: Domain) -> Dict[str, Windows]:
     if road == "openacc":
         val = [i % 10 == 9 for i in range(len(files))]
         parts = {"train": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if not v]),
-                                           OPENACC_TRAIN_SCENES),
+                                           openacc_scenes),
                  "val": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if v]), OPENACC_VAL_SCENES)}
     else:
         parts = {"train": concat_windows(windows[:-1]), "val": windows[-1]}
     return {**parts, "all": concat_windows(windows)}
 
 
-def _vehicle(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Windows], str]:
-    """Leave-one-road-out over VEHICLE_ROADS; with none held out the US-101 test scenarios are the test set."""
+def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = None
+             ) -> Tuple[Domain, Dict[str, Windows], str]:
+    """Leave-one-road-out over VEHICLE_ROADS; with none held out the US-101 test scenarios are the test set.
+    `openacc_scenes`: openacc's training part thinned to this many scenes (default OPENACC_TRAIN_SCENES)."""
+    openacc_scenes = openacc_scenes or OPENACC_TRAIN_SCENES
     if split not in (None, "all") + VEHICLE_ROADS:
         raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
     dom = get_domain("vehicle")
     held = None if split in (None, "all") else split
     kept = [r for r in VEHICLE_ROADS if r != held]
-    parts = {r: _road_parts(root, r, dom) for r in kept}
+    parts = {r: _road_parts(root, r, dom, openacc_scenes) for r in kept}
     sets = {p: concat_windows([parts[r][p] for r in kept]) for p in ("train", "val")}
     sets["test"] = (_road_parts(root, held, dom)["all"] if held else
                     us101_windows(root / US101_CSV, split="test", t_in=dom.t_in, t_out=dom.t_out))
     return dom, sets, (f"general vehicle model: train and select on {', '.join(kept)} (US-101: train / val scenarios; "
                        "arterials: all files but the last / the last; openacc: 9 in 10 files / the rest, thinned to "
-                       f"{OPENACC_TRAIN_SCENES} / {OPENACC_VAL_SCENES} scenes), test on "
+                       f"{openacc_scenes} / {OPENACC_VAL_SCENES} scenes), test on "
                        + (f"the held-out road {held} (whole; US-101: its train + val scenarios)" if held
                           else "the US-101 test scenarios"))
 
@@ -242,11 +245,15 @@ DATASETS = {"eth_ucy": _eth_ucy, "us101": _us101, "pedestrian": _pedestrian, "ve
 
 
 def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
-              max_scenes: Optional[int] = None) -> Tuple[Domain, Dict[str, Windows], str]:
+              max_scenes: Optional[int] = None, openacc_scenes: Optional[int] = None
+              ) -> Tuple[Domain, Dict[str, Windows], str]:
     """(Domain, {"train", "val", "test": Windows}, description of the data) of a domain in :data:`DATASETS`."""
     if domain not in DATASETS:
         raise ValueError(f"domain must be one of {tuple(DATASETS)}, got {domain!r}")
-    dom, sets, desc = DATASETS[domain](Path(data_root), split)
+    if openacc_scenes is not None and domain != "vehicle":
+        raise ValueError(f"openacc_scenes is an option of the vehicle domain only, not of {domain!r}")
+    extra = {} if openacc_scenes is None else {"openacc_scenes": openacc_scenes}
+    dom, sets, desc = DATASETS[domain](Path(data_root), split, **extra)
     return dom, {k: subsample_scenes(v, max_scenes) for k, v in sets.items()}, desc
 
 
@@ -517,6 +524,8 @@ def add_cli(sub) -> argparse.ArgumentParser:
                        metavar="BOOL" if kind is bool else None, help=f"{f.metadata.get('help', '')} (default {shown})")
     add_export_settings(p)
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
+    p.add_argument("--openacc-scenes", type=int, help=f"vehicle domain: openacc's training part thinned to N scenes "
+                                                       f"(default {OPENACC_TRAIN_SCENES})")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
     p.add_argument("--name", help="model name (default the split, or us101)")
@@ -591,6 +600,8 @@ def command_of(args: argparse.Namespace) -> str:
         parts += ["--blend", f"{args.blend[0]}:{args.blend[1]}"]
     if args.max_scenes:
         parts += ["--max-scenes", str(args.max_scenes)]
+    if args.openacc_scenes:
+        parts += ["--openacc-scenes", str(args.openacc_scenes)]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -608,7 +619,11 @@ def run(args: argparse.Namespace) -> int:
                          "vehicle": f"vehicle-{args.split or 'all'}"}[args.domain]
     run_dir = Path(args.run_dir) if args.run_dir else DEFAULT_RUNS / f"{name}_s{o.seed}"
     out = Path(args.out) if args.out else run_dir / f"{name}.onnx"
-    dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes)
+    if args.openacc_scenes is not None and (args.domain != "vehicle" or args.openacc_scenes < 1):
+        print("python -m export train: error: --openacc-scenes takes a positive count, with --domain vehicle only",
+              file=sys.stderr)
+        return 2
+    dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes, args.openacc_scenes)
     try:  # what depends on the domain's t_in (a blend baseline's window), checked before training, not after
         Pishgu(exported_config(o.model_config(dom.t_in, dom.t_out), args.shrink, args.blend))
     except ValueError as e:
