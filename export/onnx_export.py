@@ -168,13 +168,14 @@ class NeighbourView:
     """The `neighbours` input of a model with a radius: gather indices and a validity mask."""
 
     index: str  # (n, K) int64, padding (-1) replaced by 0
-    valid: str  # (n, K, 1) float: 1 for a real neighbour
+    valid: str  # (n, 1, K) float: 1 for a real neighbour
+    valid_nk: str  # (n, K) float, the same
 
 
 def neighbour_view(g: _Graph) -> NeighbourView:
-    valid = g.op("Unsqueeze", g.op("Cast", g.op("GreaterOrEqual", NEIGHBOURS_NAME, g.const(np.array(0))),
-                                   to=TensorProto.FLOAT), g.const([1]))  # (n, 1, K)
-    return NeighbourView(g.op("Max", NEIGHBOURS_NAME, g.const(np.array(0))), valid)
+    valid_nk = g.op("Cast", g.op("GreaterOrEqual", NEIGHBOURS_NAME, g.const(np.array(0))), to=TensorProto.FLOAT)
+    return NeighbourView(g.op("Max", NEIGHBOURS_NAME, g.const(np.array(0))),
+                         g.op("Unsqueeze", valid_nk, g.const([1])), valid_nk)
 
 
 def neighbour_sum(g: _Graph, x: str, nb: NeighbourView) -> str:
@@ -319,49 +320,89 @@ def interaction_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarra
 
 
 def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> str:
-    """`interaction_term` over the neighbour lists: (n, K, .) tensors, linear in n."""
+    """`interaction_term` over the neighbour lists: (n, K, .) tensors, linear in n.
+
+    onnxruntime broadcasts slowly when the repeated span is short (one per (i, k) pair or per subject row), so
+    nothing here broadcasts over K: what each pair needs of its subject is tiled across K by one product of the
+    flat track, and what each pair scales by (its weight, lane window, padding) enters phi's one product as
+    columns. phi's weighting folds in because the leaky ReLU is positively homogeneous, leaky(z) w = leaky(z w)
+    for w >= 0: phi's input is (x, 1) w, and padded pairs get one more column driving them far below any feature.
+    """
     c = model.config
-    t, leaky, rng = c.t_in, c.negative_slope, c.interaction_range
+    t, leaky, rng, k_max, hid = c.t_in, c.negative_slope, c.interaction_range, c.max_neighbours, c.interaction
     nb = frame.neighbours
-    sel = velocity_map(t, c.velocity_steps) * c.interaction_step_scale  # flat @ sel = velocity x scale
-    step = g.op("MatMul", frame.flat, g.const(sel, "pair_step"))  # (n, 2)
-    d_step = g.op("Sub", g.op("Gather", step, nb.index, axis=0), g.op("Unsqueeze", step, g.const([1])))  # (n, K, 2)
-    # [offset / range, relative step (, relative acceleration)] (n, K, 4 or 6): the offsets come in exact (runtime,
-    # float64), never from differences of absolute positions in float32
-    parts = [g.op("Mul", OFFSETS_NAME, g.const(np.array(1.0 / rng))), d_step]
-    if c.interaction_accel:
-        acc = g.op("MatMul", frame.flat, g.const(acceleration_map(t, c.velocity_steps) * c.interaction_step_scale,
-                                                 "pair_acc"))  # (n, 2)
-        parts.append(g.op("Sub", g.op("Gather", acc, nb.index, axis=0), g.op("Unsqueeze", acc, g.const([1]))))
-    width = 2 * len(parts)
-    d = g.op("Concat", *parts, axis=2)  # (n, K, 4 or 6)
-    # Into i's heading frame: each 2-vector v -> v @ R_i^T, R_i^T = [[ux, -uy], [uy, ux]], one batched product.
-    to_rt = np.zeros((2, 4))
-    to_rt[0, 0] = to_rt[0, 3] = 1.0  # ux
-    to_rt[1, 2], to_rt[1, 1] = 1.0, -1.0  # uy, -uy
-    rt = g.reshape(g.op("MatMul", frame.axes, g.const(to_rt, "pair_rot")), [-1, 2, 2])  # (n, 2, 2)
-    local = g.reshape(g.op("MatMul", g.reshape(d, [0, -1, 2]), rt), [-1, width])  # (n K, 4 or 6)
-    if c.interaction_lane:  # [local, g, g x local], g = max(0, 1 - |lateral offset| / lane); column 1 = lateral / range
-        lateral = g.op("Abs", g.op("Slice", local, g.const([1]), g.const([2]), g.const([1])))  # (n K, 1)
-        gate = g.op("Relu", g.op("Sub", g.const(np.array(1.0)),
-                                 g.op("Mul", lateral, g.const(np.array(rng / c.interaction_lane)))))
-        local = g.op("Concat", local, gate, g.op("Mul", gate, local), axis=1)  # (n K, 2 width + 1)
-    # one 2-D product with the bias and the activation fused, then back to (n, K, H)
-    phi = g.reshape(g.gemm(local, _np(model.inter_phi.weight).T, _np(model.inter_phi.bias), act="LeakyRelu",
-                           name="phi", alpha=leaky), [-1, c.max_neighbours, c.interaction])
-    dsq = g.op("ReduceSumSquare", OFFSETS_NAME, g.const([2]), keepdims=0)  # (n, K): |p_j - p_i|^2
+    # Per subject: [step (, acceleration)] x scale and a constant 1; gathered for j, minus i's tiled over K.
+    maps = [velocity_map(t, c.velocity_steps)] + ([acceleration_map(t, c.velocity_steps)] if c.interaction_accel
+                                                  else [])
+    table_w = np.concatenate(maps + [np.zeros((2 * t, 1))], 1) * c.interaction_step_scale  # (2 T, q)
+    q = table_w.shape[1]
+    table_b = np.zeros(q)
+    table_b[-1] = 1.0
+    table = g.gemm(frame.flat, table_w, table_b, name="pair_table")  # (n, q)
+    own = g.op("Reshape", g.op("MatMul", frame.flat, g.const(np.tile(table_w, (1, k_max)), "pair_own")),
+               g.const([0, k_max, q]))  # (n, K, q): i's own row, constant column 0
+    rel = g.op("Sub", g.op("Gather", table, nb.index, axis=0), own)  # (n, K, q): [j - i (2 each), 1]
+    # d = [offset / range, relative vectors, 1] (width + 1) and its per-vector swap (y, -x); then
+    # local = d ux + swap(d) uy, the vectors in i's heading frame (the 1 kept by its own factor).
+    width = 2 + q - 1
+    d_of_off, d_of_rel = np.zeros((2, width + 1)), np.zeros((q, width + 1))
+    d_of_off[:, :2] = np.eye(2) / rng
+    d_of_rel[:, 2:] = np.eye(q)
+    swap = np.zeros((width + 1, width + 1))
+    for v in range(0, width, 2):
+        swap[v + 1, v], swap[v, v + 1] = 1.0, -1.0
+    both = g.op("Add", g.op("MatMul", OFFSETS_NAME, g.const(np.concatenate([d_of_off, d_of_off @ swap], 1), "pair_off")),
+                g.op("MatMul", rel, g.const(np.concatenate([d_of_rel, d_of_rel @ swap], 1), "pair_rel")))
+    factor_w = np.zeros((2, 2 * (width + 1)))  # axes @ this + factor_b: [ux .. ux, 1, uy .. uy, 0]
+    factor_w[0, :width], factor_w[1, width + 1: 2 * width + 1] = 1.0, 1.0
+    factor_b = np.zeros(2 * (width + 1))
+    factor_b[width] = 1.0
+    factors = g.op("Reshape", g.gemm(frame.axes, np.tile(factor_w, (1, k_max)), np.tile(factor_b, k_max),
+                                     name="pair_axes"), g.const([0, k_max, 2 * (width + 1)]))
+    rotated = g.op("Mul", both, factors)  # (n, K, 2 (width + 1)); local_ext = rotated @ [I; I] = [local, 1]
+    halves = np.concatenate([np.eye(width + 1), np.eye(width + 1)])
+    # phi's input columns: [local, (g, g local,) 1 (bias), (padding)] = this product x the pair's scales
+    lane, pooled_max = bool(c.interaction_lane), c.interaction_pool == "max"
+    n_in = (2 * width + 1 if lane else width) + 1 + pooled_max
+    cols = np.zeros((width + 1, n_in))
+    cols[:width, :width] = np.eye(width)
+    cols[width, width:] = 1.0  # the 1s: g and the bias (and padding) columns
+    if lane:
+        cols[:width, width + 1: 2 * width + 1] = np.eye(width)
+        cols[width, width + 1: 2 * width + 1] = 0.0
+    ones = g.op("MatMul", rotated, g.const(halves @ cols, "pair_cols"))  # (n, K, n_in)
+    valid = nb.valid_nk
+    dsq = g.op("Squeeze", g.op("MatMul", g.op("Mul", OFFSETS_NAME, OFFSETS_NAME), g.const(np.ones((2, 1)))),
+               g.const([2]))  # (n, K): |p_j - p_i|^2
     dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY))))
-    weight = g.op("Mul", g.op("Unsqueeze", g.op("Exp", g.op("Mul", dist, g.const(np.array(-1.0 / rng)))),
-                              g.const([1])), nb.valid)  # (n, 1, K): exp(-d / range), 0 for padding
-    if c.interaction_pool == "max":  # padding pushed far below any feature, and a subject with none gets 0
-        valid = g.op("Transpose", nb.valid, perm=[0, 2, 1])  # (n, K, 1)
-        weighted = g.op("Mul", phi, g.op("Transpose", weight, perm=[0, 2, 1]))
-        masked = g.op("Add", weighted, g.op("Mul", g.op("Sub", g.const(np.array(1.0)), valid),
-                                            g.const(np.array(POOL_FLOOR))))
-        agg = g.op("Mul", g.op("ReduceMax", masked, g.const([1]), keepdims=0),
-                   g.op("ReduceMax", valid, g.const([1]), keepdims=0))  # (n, H)
+    weight = g.op("Mul", g.op("Exp", g.op("Mul", dist, g.const(np.array(-1.0 / rng)))), valid)  # (n, K), 0 padding
+    scales, scale_cols = [weight], [np.r_[np.ones(width), 0.0, np.zeros(n_in - width - 1)]]
+    if lane:  # g = max(0, 1 - |lateral offset| / lane); column 1 of local = lateral / range
+        lateral = g.op("Squeeze", g.op("MatMul", rotated, g.const(halves[:, 1:2], "pair_lateral")), g.const([2]))
+        gate = g.op("Relu", g.op("Sub", g.const(np.array(1.0)),
+                                 g.op("Mul", g.op("Abs", lateral), g.const(np.array(rng / c.interaction_lane)))))
+        scales.append(g.op("Mul", weight, gate))
+        gated = np.zeros(n_in)
+        gated[width: 2 * width + 1] = 1.0
+        scale_cols.append(gated)
+    bias_col = 2 * width + 1 if lane else width
+    scale_cols[0][bias_col] = 1.0  # the bias scales with the weight too
+    if pooled_max:  # padding: leaky(PAD) lands at POOL_FLOOR, below any feature; real pairs get exactly 0 here
+        pad = POOL_FLOOR / leaky if leaky > 0 else POOL_FLOOR
+        scales.append(g.op("Mul", g.op("Sub", g.const(np.array(1.0)), valid), g.const(np.array(pad))))
+        scale_cols.append(np.eye(n_in)[n_in - 1])
+    stacked = g.op("Reshape", g.op("Concat", *[g.op("Unsqueeze", s_, g.const([0])) for s_ in scales], axis=0),
+                   g.const([len(scales), -1]))  # (s, n K)
+    scale = g.op("Gemm", stacked, g.const(np.stack(scale_cols), "pair_scale"), transA=1)  # (n K, n_in)
+    w_phi = _np(model.inter_phi.weight).T  # (inputs, H)
+    w_in = np.concatenate([w_phi, _np(model.inter_phi.bias)[None]] + ([np.ones((1, hid))] if pooled_max else []))
+    phi = g.gemm(g.op("Mul", g.reshape(ones, [-1, n_in]), scale), w_in, act="LeakyRelu", name="phi", alpha=leaky)
+    phi = g.reshape(phi, [-1, k_max, hid])  # (n, K, H), already weighted
+    if pooled_max:  # a subject with no listed neighbour gets 0
+        agg = g.op("Mul", g.op("ReduceMax", phi, g.const([1]), keepdims=0),
+                   g.op("ReduceMax", valid, g.const([1]), keepdims=1))  # (n, H)
     else:
-        agg = g.op("Squeeze", g.op("MatMul", weight, phi), g.const([1]))  # (n, H): the weighted sum in one product
+        agg = g.op("ReduceSum", phi, g.const([1]), keepdims=0)
     mid = g.gemm(agg, _np(model.inter_mid.weight).T, _np(model.inter_mid.bias), act="LeakyRelu", alpha=leaky)
     w_out, b_out = _np(model.inter_out.weight).T, _np(model.inter_out.bias)
     return g.gemm(mid, w_out @ into, b_out @ into, name="inter_out")
