@@ -15,6 +15,8 @@ observed and future positions alike) with torch ops on the batch:
   width in [0, smooth] steps per scene), so sources annotated with different smoothing look alike,
 * optional time reversal of whole scenes (observed and future steps read backwards, with a probability), so that
   a source's typical speed changes (slowing down towards signals) are not learnt as a rule of all roads,
+* optional stretch along a scene's road axis (distances along it times (1 + stretch)^u, u uniform in [-1, 1],
+  offsets across it kept), so speeds and gaps beyond the training roads' own keep their time gaps and lanes,
 * optional bend (a scene's road axis laid onto a circular arc of a curvature uniform in [-bend, bend] 1/m, every
   subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves,
 * optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
@@ -128,11 +130,12 @@ class Augment:
     bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
     bend_share: float = 1.0  # the probability that a scene is bent at all (the rest keep their straight roads)
     reverse: float = 0.0  # per scene, the probability that its whole window is read backwards in time
+    stretch: float = 0.0  # per scene, distances along the road x (1 + stretch)^u, u uniform in [-1, 1]
 
     @property
     def active(self) -> bool:
         return (self.rotate or self.reflect or self.scale > 0 or self.translate > 0 or self.noise > 0
-                or self.noise_max > 0 or self.smooth > 0 or self.bend > 0 or self.reverse > 0)
+                or self.noise_max > 0 or self.smooth > 0 or self.bend > 0 or self.reverse > 0 or self.stretch > 0)
 
     def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
         if not self.active:
@@ -166,15 +169,15 @@ class Augment:
             whole = torch.cat([obs, fut], 1)
             whole = torch.where(backwards[:, None, None], whole.flip(1), whole)
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]
+        if self.stretch > 0:  # before the bend and the rotation, along the scene's straight road
+            factor = (1 + self.stretch) ** (torch.rand(s, generator=g, dtype=dtype) * 2 - 1)
+            whole = stretch_along(torch.cat([obs, fut], 1), centre[fi], road_axis(obs, fut, fi, s)[fi], factor[fi])
+            obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         if self.bend > 0:  # before the rotation: the arc's axis is the scene's own direction of travel
             curvature = (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.bend
             if self.bend_share < 1:  # drawn only then, so recipes without it keep their random stream
                 curvature = curvature * (torch.rand(s, generator=g, dtype=dtype) < self.bend_share).to(dtype)
-            travel = fut[:, -1] - obs[:, 0]
-            doubled = torch.atan2(2 * travel[:, 0] * travel[:, 1], travel[:, 0] ** 2 - travel[:, 1] ** 2)
-            weight = travel.norm(dim=1)  # the axis up to sign: opposite lanes agree on it
-            axis = 0.5 * torch.atan2(torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.sin(doubled)),
-                                     torch.zeros(s, dtype=dtype).index_add_(0, fi, weight * torch.cos(doubled)))
+            axis = road_axis(obs, fut, fi, s)
             whole = bend_onto_arc(torch.cat([obs, fut], 1), centre[fi], axis[fi], curvature[fi])
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         obs, fut = apply(obs), apply(fut)
@@ -186,6 +189,25 @@ class Augment:
             sigma = self.noise + torch.rand(s, generator=g, dtype=dtype)[fi] * self.noise_max
             obs = obs + jitter(obs.shape, self.noise_corr, g, dtype) * sigma[:, None, None]
         return Batch(obs, fut, fi, s)
+
+
+def road_axis(obs: torch.Tensor, fut: torch.Tensor, frame_index: torch.Tensor, n_frames: int) -> torch.Tensor:
+    """Each scene's road direction (n_frames,) in radians, up to sign: the mean of its tracks' directions of travel
+    (first observed to last future position) as doubled angles weighted by distance, so opposite lanes agree."""
+    travel = fut[:, -1] - obs[:, 0]
+    doubled = torch.atan2(2 * travel[:, 0] * travel[:, 1], travel[:, 0] ** 2 - travel[:, 1] ** 2)
+    weight, zeros = travel.norm(dim=1), torch.zeros(n_frames, dtype=obs.dtype)
+    return 0.5 * torch.atan2(zeros.index_add(0, frame_index, weight * torch.sin(doubled)),
+                             zeros.index_add(0, frame_index, weight * torch.cos(doubled)))
+
+
+def stretch_along(p: torch.Tensor, centre: torch.Tensor, axis: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """Each track of p (n, T, 2) with its offset from `centre` (n, 2) along the road `axis` (n,) radians times
+    `factor` (n,), the offset across unchanged: speeds, accelerations and gaps along the road scale together
+    (the same time gaps at another speed), lanes keep their width."""
+    u = torch.stack([torch.cos(axis), torch.sin(axis)], -1)[:, None]  # (n, 1, 2)
+    along = ((p - centre[:, None]) * u).sum(-1, keepdim=True)
+    return p + (factor[:, None, None] - 1) * along * u
 
 
 def bend_onto_arc(p: torch.Tensor, centre: torch.Tensor, axis: torch.Tensor, curvature: torch.Tensor) -> torch.Tensor:

@@ -85,6 +85,9 @@ class TrainOptions:
     aug_reverse: float = field(default=0.0, metadata=field_help(
         "per scene, the probability of reading its whole window backwards in time (one source's speed changes, "
         "e.g. slowing down towards signals, not learnt as a rule)"))
+    aug_stretch: float = field(default=0.0, metadata=field_help(
+        "per scene, distances along the road times (1 + this)^u, u uniform in [-1, 1]: speeds and gaps beyond the "
+        "training roads' own, lanes unchanged"))
     val_noise: float = field(default=0.0, metadata=field_help(
         "pick the best epoch on validation inputs with seeded Gaussian noise of this sigma (noise seed 0); "
         "the exported card's figures stay clean"))
@@ -110,6 +113,8 @@ class TrainOptions:
         for name in ("aug_reverse", "aug_bend_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} is a probability in [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.aug_stretch < math.inf:
+            raise ValueError(f"aug_stretch must be a finite value >= 0, got {self.aug_stretch}")
         if not 0 <= self.val_noise < math.inf:
             raise ValueError(f"val_noise must be a finite sigma >= 0, got {self.val_noise}")
         if not 0 <= self.ema < 1:
@@ -127,7 +132,7 @@ class TrainOptions:
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
                        noise_corr=self.aug_noise_corr, smooth=self.aug_smooth, bend=self.aug_bend,
-                       bend_share=self.aug_bend_share, reverse=self.aug_reverse)
+                       bend_share=self.aug_bend_share, reverse=self.aug_reverse, stretch=self.aug_stretch)
 
 
 # --------------------------------------------------------------------------------------------

@@ -361,6 +361,36 @@ def test_bend_share_leaves_the_other_scenes_straight():
     with pytest.raises(ValueError, match="aug_bend_share"):
         train.TrainOptions(aug_bend_share=-0.1)
 
+def test_stretch_scales_speeds_and_gaps_along_the_road_and_keeps_the_lanes():
+    from export.data import Batch, road_axis, stretch_along
+
+    t = torch.arange(40, dtype=torch.float64)[:, None]
+    road = torch.tensor([math.cos(0.3), math.sin(0.3)], dtype=torch.float64)  # a road 0.3 rad off the x axis
+    across = torch.stack([-road[1], road[0]])
+    # per scene: a car at 10 m/s and its follower 20 m behind in the next lane (3.5 m across)
+    cars = [t * 1.0 * road, t * 1.0 * road - 20 * road + 3.5 * across]
+    scenes = torch.stack([c for _ in range(50) for c in cars])  # scenes apart by their frame index only
+    fi = torch.arange(50).repeat_interleave(2)
+    axis = road_axis(scenes[:, :15], scenes[:, 15:], fi, 50)
+    torch.testing.assert_close(torch.remainder(axis, math.pi), torch.full((50,), 0.3, dtype=torch.float64))
+    centre = scenes[:, 14].reshape(50, 2, 2).mean(1)[fi]
+    same = stretch_along(scenes, centre, axis[fi], torch.ones(100, dtype=torch.float64))
+    torch.testing.assert_close(same, scenes)
+    b = Batch(scenes[:, :15].float(), scenes[:, 15:].float(), fi, 50)
+    a = Augment(rotate=False, reflect=False, stretch=1.0)(b, torch.Generator().manual_seed(0))
+    whole = torch.cat([a.obs, a.fut], 1).double()
+    speed = (whole[:, 1:] - whole[:, :-1]).norm(dim=-1)  # (100, 39), constant along each track
+    torch.testing.assert_close(speed, speed[:, :1].expand_as(speed), atol=1e-4, rtol=0)
+    factor = speed[::2, 0]  # the leader's speed, in m per step: the scene's factor
+    assert 0.5 <= float(factor.min()) and float(factor.max()) <= 2.0 and float(factor.max() - factor.min()) > 0.5
+    gap = ((whole[0::2] - whole[1::2]) * road).sum(-1)  # along the road, every step
+    torch.testing.assert_close(gap, 20.0 * factor[:, None].expand_as(gap), atol=1e-3, rtol=0)  # the time gap kept
+    lane = ((whole[1::2] - whole[0::2]) * across).sum(-1)
+    torch.testing.assert_close(lane, torch.full_like(lane, 3.5), atol=1e-3, rtol=0)  # lanes keep their width
+    with pytest.raises(ValueError, match="aug_stretch"):
+        train.TrainOptions(aug_stretch=-1.0)
+
+
 def test_reversal_reads_whole_scenes_backwards():
     from export.data import Batch
 
