@@ -168,20 +168,21 @@ class NeighbourView:
     """The `neighbours` input of a model with a radius: gather indices and a validity mask."""
 
     index: str  # (n, K) int64, padding (-1) replaced by 0
-    valid: str  # (n, 1, K) float: 1 for a real neighbour
-    valid_nk: str  # (n, K) float, the same
+    valid: str  # (n, K) float: 1 for a real neighbour
 
 
 def neighbour_view(g: _Graph) -> NeighbourView:
-    valid_nk = g.op("Cast", g.op("GreaterOrEqual", NEIGHBOURS_NAME, g.const(np.array(0))), to=TensorProto.FLOAT)
-    return NeighbourView(g.op("Max", NEIGHBOURS_NAME, g.const(np.array(0))),
-                         g.op("Unsqueeze", valid_nk, g.const([1])), valid_nk)
+    valid = g.op("Cast", g.op("GreaterOrEqual", NEIGHBOURS_NAME, g.const(np.array(0))), to=TensorProto.FLOAT)
+    return NeighbourView(g.op("Max", NEIGHBOURS_NAME, g.const(np.array(0))), valid)
 
 
-def neighbour_sum(g: _Graph, x: str, nb: NeighbourView) -> str:
-    """sum over each subject's neighbours of the rows of x (n, d) -> (n, d): a gather, then one batched
-    product (n, 1, K) x (n, K, d) with the validity mask, which masks and sums in one pass."""
-    return g.op("Squeeze", g.op("MatMul", nb.valid, g.op("Gather", x, nb.index, axis=0)), g.const([1]))
+def neighbour_sum(g: _Graph, x: str, width: int, k_max: int) -> str:
+    """sum over each subject's neighbours of the rows of x (n, width) -> (n, width): x gets a zero row last, which
+    padding (-1) gathers; the lists' transpose gathers (K, n, width), so that the sum over K is one (1, K) product."""
+    padded = g.op("Concat", x, g.const(np.zeros((1, width)), "zero_row"), axis=0)
+    listed = g.op("Gather", padded, g.op("Transpose", NEIGHBOURS_NAME, perm=[1, 0]), axis=0)  # (K, n, width)
+    summed = g.op("MatMul", g.const(np.ones((1, k_max))), g.reshape(listed, [k_max, -1]))
+    return g.reshape(summed, [-1, width])
 
 
 def _track_maps(t: int, t_out: int) -> dict:
@@ -258,8 +259,10 @@ def noise_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> 
     q = g.op("Sqrt", g.op("ReduceMean", g.op("Mul", residual, residual), g.const([1]), keepdims=1))  # (n, 1)
     if frame.neighbours is not None:
         nb = frame.neighbours
-        count = g.op("Squeeze", g.op("ReduceSum", nb.valid, g.const([2]), keepdims=1), g.const([1]))  # (n, 1)
-        mean = g.op("Div", g.op("Add", q, neighbour_sum(g, q, nb)), g.op("Add", count, g.const(np.array(1.0))))
+        count = g.op("ReduceSum", nb.valid, g.const([1]), keepdims=1)  # (n, 1)
+        listed = g.op("Mul", g.op("Gather", g.reshape(q, [-1]), nb.index, axis=0), nb.valid)  # (n, K)
+        mean = g.op("Div", g.op("Add", q, g.op("ReduceSum", listed, g.const([1]), keepdims=1)),
+                    g.op("Add", count, g.const(np.array(1.0))))
     else:
         mean = g.op("ReduceMean", q, g.const([0]), keepdims=1)  # (1, 1): one frame, broadcast below
     level = g.op("Log", g.op("Add", mean, g.const(np.array(NOISE_TINY))))
@@ -351,7 +354,8 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     swap = np.zeros((width + 1, width + 1))
     for v in range(0, width, 2):
         swap[v + 1, v], swap[v, v + 1] = 1.0, -1.0
-    both = g.op("Add", g.op("MatMul", OFFSETS_NAME, g.const(np.concatenate([d_of_off, d_of_off @ swap], 1), "pair_off")),
+    both = g.op("Add",
+                g.op("MatMul", OFFSETS_NAME, g.const(np.concatenate([d_of_off, d_of_off @ swap], 1), "pair_off")),
                 g.op("MatMul", rel, g.const(np.concatenate([d_of_rel, d_of_rel @ swap], 1), "pair_rel")))
     factor_w = np.zeros((2, 2 * (width + 1)))  # axes @ this + factor_b: [ux .. ux, 1, uy .. uy, 0]
     factor_w[0, :width], factor_w[1, width + 1: 2 * width + 1] = 1.0, 1.0
@@ -370,8 +374,8 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     if lane:
         cols[:width, width + 1: 2 * width + 1] = np.eye(width)
         cols[width, width + 1: 2 * width + 1] = 0.0
-    ones = g.op("MatMul", rotated, g.const(halves @ cols, "pair_cols"))  # (n, K, n_in)
-    valid = nb.valid_nk
+    unscaled = g.op("MatMul", rotated, g.const(halves @ cols, "pair_cols"))  # (n, K, n_in): phi input before scaling
+    valid = nb.valid
     dsq = g.op("Squeeze", g.op("MatMul", g.op("Mul", OFFSETS_NAME, OFFSETS_NAME), g.const(np.ones((2, 1)))),
                g.const([2]))  # (n, K): |p_j - p_i|^2
     dist = g.op("Sqrt", g.op("Add", dsq, g.const(np.array(INTERACTION_TINY))))
@@ -396,7 +400,7 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
     scale = g.op("Gemm", stacked, g.const(np.stack(scale_cols), "pair_scale"), transA=1)  # (n K, n_in)
     w_phi = _np(model.inter_phi.weight).T  # (inputs, H)
     w_in = np.concatenate([w_phi, _np(model.inter_phi.bias)[None]] + ([np.ones((1, hid))] if pooled_max else []))
-    phi = g.gemm(g.op("Mul", g.reshape(ones, [-1, n_in]), scale), w_in, act="LeakyRelu", name="phi", alpha=leaky)
+    phi = g.gemm(g.op("Mul", g.reshape(unscaled, [-1, n_in]), scale), w_in, act="LeakyRelu", name="phi", alpha=leaky)
     phi = g.reshape(phi, [-1, k_max, hid])  # (n, K, H), already weighted
     if pooled_max:  # a subject with no listed neighbour gets 0
         agg = g.op("Mul", g.op("ReduceMax", phi, g.const([1]), keepdims=0),
@@ -430,7 +434,7 @@ def encode(g: _Graph, model: Pishgu, frame: FrameView, context: Optional[FrameVi
     biases = np.concatenate([_np(gin.nn.l1.bias), _np(gin.nn2.l1.bias)])
     if frame.neighbours is not None:  # MLP1 sees the sum over each subject's neighbour list
         # MLP1's first layer is linear: project every subject's features first, then sum half as many columns
-        summed = neighbour_sum(g, g.op("MatMul", f, g.const(w1, "gin_w1")), frame.neighbours)  # (n, 4T)
+        summed = neighbour_sum(g, g.op("MatMul", f, g.const(w1, "gin_w1")), w1.shape[1], c.max_neighbours)  # (n, 4T)
         spread = np.concatenate([np.zeros((w1.shape[1], w0.shape[1])), np.eye(w1.shape[1])], 1)
         z = g.gemm(f, np.concatenate([w0, np.zeros_like(w1)], 1), c=g.gemm(summed, spread, biases), act="LeakyRelu",
                    alpha=leaky)
@@ -534,46 +538,59 @@ def head(g: _Graph, model: Pishgu, frame: FrameView, gated: str, spatial: str) -
         offsets = g.op("Add", offsets, g.const(b_off, "conv_d_b"))
     if base is not None:
         offsets = g.op("Add", offsets, base)
-    # Offsets (local) -> world: world = o * ux + (o @ swap_out) * uy + last position.
+    # Offsets (local) -> world: world = o ux + (o @ swap_out) uy + last position.
     swap_out = np.zeros((n_out, n_out))  # (ox, oy) -> (-oy, ox)
     for k in range(c.t_out):
         swap_out[2 * k + 1, 2 * k] = -1.0
         swap_out[2 * k, 2 * k + 1] = 1.0
-    spread_out = np.zeros((2, 2 * n_out))
-    spread_out[0, :n_out], spread_out[1, n_out:] = 1.0, 1.0
-    rotated = g.op("Mul", g.op("MatMul", offsets, g.const(np.concatenate([np.eye(n_out), swap_out], 1), "rot")),
-                   g.op("MatMul", frame.axes_out, g.const(spread_out, "spread")))  # (n, 2 n_out)
-    return g.gemm(rotated, np.concatenate([np.eye(n_out), np.eye(n_out)]),
-                  c=g.op("MatMul", x_flat, g.const(to_end, "to_end")))
+    along, across = np.zeros((2, n_out)), np.zeros((2, n_out))
+    along[0], across[1] = 1.0, 1.0  # axes_out @ these: ux (uy) on every column
+    rotated = g.op("Add", g.op("Mul", offsets, g.op("MatMul", frame.axes_out, g.const(along, "ux_out"))),
+                   g.op("Mul", g.op("MatMul", offsets, g.const(swap_out, "rot")),
+                        g.op("MatMul", frame.axes_out, g.const(across, "uy_out"))))  # (n, n_out)
+    return g.op("Add", rotated, g.op("MatMul", x_flat, g.const(to_end, "to_end")))
 
 
 def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) -> str:
     """`Pishgu.kinematic_base` with a kinematic choice: (n, 2 T_out) offsets in the network frame.
 
-    The linear candidates (CV-k, CA-k) come from one product of the frame's coordinates (side by side), the
-    constant-turn-rate ones from `turning_candidate`; the softmax weights (n, 1, C) then mix them in one batched
-    product."""
+    The linear candidates (CV-k, CA-k) are never built: each is a low-rank map of the coordinates, so the weights
+    scale its few factors and one product takes them all to the future; the constant-turn-rate ones come from
+    `turning_candidate` and add their weighted offsets."""
     c = model.config
-    n_out, maps = 2 * c.t_out, _np(model.kinematics)  # (C linear, T_out, T_in)
-    parts = []
-    if len(maps):
-        flat_maps = np.concatenate([np.kron(m.T, np.eye(2)) for m in maps], 1)  # (2 T_in, C * 2 T_out)
-        parts.append(g.reshape(g.op("MatMul", frame.src, g.const(frame.pre @ flat_maps, "kinematics")),
-                               [-1, len(maps), n_out]))
-    parts += [turning_candidate(g, frame, k, c.t_in, c.t_out) for k in c.turn_steps]
-    candidates = parts[0] if len(parts) == 1 else g.op("Concat", *parts, axis=1)
-    # the candidates come linear ones first; the choice layer's rows follow them (a softmax mix is the same in
-    # any order)
+    maps = _np(model.kinematics)  # (C linear, T_out, T_in)
+    # the linear candidates come first, then the turning ones; the choice layer's rows follow that order
     order = [i for i, n in enumerate(c.choices) if is_linear(n)] + [i for i, n in enumerate(c.choices)
                                                                     if not is_linear(n)]
     logits = g.gemm(features, _np(model.choice.weight)[order].T, _np(model.choice.bias)[order], name="choice")
-    weights = g.op("Unsqueeze", g.op("Softmax", logits, axis=-1), g.const([1]))  # (n, 1, C)
-    return g.reshape(g.op("MatMul", weights, candidates), [-1, n_out])
+    weights = g.op("Softmax", logits, axis=-1)  # (n, C)
+    n_lin = len(maps)
+    mix = None
+    if n_lin:  # sum_c w_c (src @ M_c), each map of rank r_c <= 3 (CV, CA) as M_c = E_c A_c: the weights scale the
+        # src @ E_c (2 r_c columns each), one product maps them all to the future: small same-shape products only
+        lows, highs = [], []
+        for m in maps:  # m (T_out, T_in) = (U S) V^T to float64 precision
+            u, sv, vt = np.linalg.svd(m)
+            r = int((sv > sv[0] * 1e-12).sum())
+            lows.append(frame.pre @ np.kron(vt[:r].T, np.eye(2)))  # (src width, 2 r)
+            highs.append(np.kron((u[:, :r] * sv[:r]).T, np.eye(2)))  # (2 r, 2 T_out)
+        w_tile = np.zeros((len(c.choices), sum(low.shape[1] for low in lows)))
+        start = 0
+        for m, low in enumerate(lows):
+            w_tile[m, start: start + low.shape[1]] = 1.0
+            start += low.shape[1]
+        scaled = g.op("Mul", g.op("MatMul", frame.src, g.const(np.concatenate(lows, 1), "kinematics_in")),
+                      g.op("MatMul", weights, g.const(w_tile, "choice_tile")))
+        mix = g.op("MatMul", scaled, g.const(np.concatenate(highs), "kinematics_out"))
+    for m, k in enumerate(c.turn_steps, start=n_lin):  # (n, 1) weight x (n, 2 T_out) candidate
+        part = g.op("Mul", g.rows(weights, m, m + 1), turning_candidate(g, frame, k, c.t_in, c.t_out))
+        mix = part if mix is None else g.op("Add", mix, part)
+    return mix
 
 
 def turning_candidate(g: _Graph, frame: FrameView, k: int, t: int, t_out: int) -> str:
     """`pishgu_edge.metrics.constant_turn_rate` over k steps on the network frame's flat track, as offsets from the
-    last position: (n, 1, 2 T_out)."""
+    last position: (n, 2 T_out)."""
     # the mean velocity over the last k steps, and over the k before them
     velocities = np.concatenate([velocity_map(t, k), earlier_velocity_map(t, k)], 1)  # (2 T_in, 4)
     rb = g.op("MatMul", frame.src, g.const(frame.pre @ velocities, "turn_velocities"))  # (n, 4)
@@ -591,9 +608,8 @@ def turning_candidate(g: _Graph, frame: FrameView, k: int, t: int, t_out: int) -
     spread = np.tile(np.eye(2), (1, t_out))  # (2, 2 T_out): a vector's x on every x column, y on every y
     along = g.op("MatMul", g.op("Cos", angle), g.const(cumsum @ twice, "turn_along"))
     across = g.op("MatMul", g.op("Sin", angle), g.const(cumsum @ twice, "turn_across"))
-    offsets = g.op("Add", g.op("Mul", along, g.op("MatMul", recent, g.const(spread, "spread_recent"))),
-                   g.op("Mul", across, g.op("MatMul", left, g.const(spread, "spread_left"))))
-    return g.op("Unsqueeze", offsets, g.const([1]))
+    return g.op("Add", g.op("Mul", along, g.op("MatMul", recent, g.const(spread, "spread_recent"))),
+                g.op("Mul", across, g.op("MatMul", left, g.const(spread, "spread_left"))))
 
 
 def blend(g: _Graph, model: Pishgu, frame: FrameView, future: str) -> str:

@@ -71,6 +71,10 @@ def _trained_looking(config, seed=0):
                       interaction_lane=0.5, interaction_accel=True, neighbour_radius=4.0, max_neighbours=4),
     PishguConfig.edge(8, 12, velocity_steps=2, interaction=8, interaction_accel=True, neighbour_radius=4.0,
                       max_neighbours=6),
+    PishguConfig.edge(8, 12, interaction=8, interaction_range=3.0, interaction_lane=0.5, neighbour_radius=4.0,
+                      max_neighbours=6),  # the lane window under the sum
+    PishguConfig.edge(15, 25, velocity_steps=4, interaction=8, interaction_pool="max", interaction_range=3.0,
+                      interaction_lane=0.5, negative_slope=0.0, neighbour_radius=4.0, max_neighbours=4),  # ReLU
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
                  f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}-{c.interaction_pool}"
@@ -130,7 +134,10 @@ BLOCK_CONFIGS = [PishguConfig.paper(8, 12), PishguConfig.edge(15, 25), PishguCon
                  PishguConfig(frame="heading", output_activation=True, interaction=8, interaction_range=3.0),
                  PishguConfig.edge(8, 12, interaction=8, interaction_range=3.0, neighbour_radius=5.0, max_neighbours=3,
                                    speed_floor=0.1),
-                 PishguConfig.edge(8, 12, noise_context=True, neighbour_radius=5.0, max_neighbours=3)]
+                 PishguConfig.edge(8, 12, noise_context=True, neighbour_radius=5.0, max_neighbours=3),
+                 PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4,ct4", interaction=8,
+                                   interaction_pool="max", interaction_range=3.0, interaction_lane=0.5,
+                                   interaction_accel=True, noise_context=True, neighbour_radius=4.0, max_neighbours=4)]
 
 
 @pytest.mark.parametrize("config", BLOCK_CONFIGS,
