@@ -20,8 +20,9 @@ observed and future positions alike) with torch ops on the batch:
 * optional bend (a scene's road axis laid onto a circular arc of a curvature uniform in [-bend, bend] 1/m, every
   subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves,
 * optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
-  per scene uniformly in [0, noise_max] so one model sees clean and tracker-like inputs; ``noise_corr`` mixes in
-  temporally correlated jitter (an AR(1) series of that coefficient, the same marginal sigma).
+  per scene uniformly in [0, noise_max] so one model sees clean and tracker-like inputs (``noise_share``: the
+  probability that a scene is noisy at all); ``noise_corr`` mixes in temporally correlated jitter (an AR(1) series of
+  that coefficient, the same marginal sigma).
 """
 from __future__ import annotations
 
@@ -126,6 +127,7 @@ class Augment:
     noise: float = 0.0  # sigma of per-coordinate noise on observed positions
     noise_max: float = 0.0  # per scene, a noise sigma uniform in [0, noise_max] (added to ``noise``)
     noise_corr: float = 0.0  # AR(1) coefficient of the noise along time (0 = white)
+    noise_share: float = 1.0  # the probability that a scene gets the noise at all (the rest stay clean)
     smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
     bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
     bend_share: float = 1.0  # the probability that a scene is bent at all (the rest keep their straight roads)
@@ -187,6 +189,8 @@ class Augment:
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]
         if self.noise > 0 or self.noise_max > 0:
             sigma = self.noise + torch.rand(s, generator=g, dtype=dtype)[fi] * self.noise_max
+            if self.noise_share < 1:  # drawn only then, so recipes without it keep their random stream
+                sigma = sigma * (torch.rand(s, generator=g, dtype=dtype) < self.noise_share).to(dtype)[fi]
             obs = obs + jitter(obs.shape, self.noise_corr, g, dtype) * sigma[:, None, None]
         return Batch(obs, fut, fi, s)
 

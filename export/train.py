@@ -74,6 +74,8 @@ class TrainOptions:
     aug_noise: float = field(default=0.0, metadata=field_help("input noise sigma"))
     aug_noise_max: float = field(default=0.0, metadata=field_help(
         "per scene, extra input noise of a sigma drawn uniformly in [0, this] (clean and tracker-like inputs)"))
+    aug_noise_share: float = field(default=1.0, metadata=field_help(
+        "the probability that a scene gets the input noise at all (the others stay clean, as annotations are)"))
     aug_noise_corr: float = field(default=0.0, metadata=field_help(
         "AR(1) coefficient of the input noise along time (0 = white; jitter that lasts a few steps)"))
     aug_smooth: float = field(default=0.0, metadata=field_help(
@@ -110,7 +112,7 @@ class TrainOptions:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_scenes < 1 or not self.lr > 0 or self.threads < 1:
             raise ValueError("epochs, batch_scenes and threads must be >= 1 and lr > 0")
-        for name in ("aug_reverse", "aug_bend_share"):
+        for name in ("aug_reverse", "aug_bend_share", "aug_noise_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} is a probability in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.aug_stretch < math.inf:
@@ -131,7 +133,8 @@ class TrainOptions:
             raise ValueError(f"augment: unknown part(s) {sorted(unknown)}; use rotate, reflect or none")
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
-                       noise_corr=self.aug_noise_corr, smooth=self.aug_smooth, bend=self.aug_bend,
+                       noise_corr=self.aug_noise_corr, noise_share=self.aug_noise_share, smooth=self.aug_smooth,
+                       bend=self.aug_bend,
                        bend_share=self.aug_bend_share, reverse=self.aug_reverse, stretch=self.aug_stretch)
 
 

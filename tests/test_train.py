@@ -281,6 +281,22 @@ def test_noise_level_is_drawn_per_scene():
     assert per_scene.max() > 0.12 and per_scene.min() < 0.06 and per_scene.max() < 0.25
 
 
+def test_noise_share_leaves_the_other_scenes_clean():
+    w = synthetic(200, 2)
+    b = full_batch(w)
+    same = Augment(rotate=False, reflect=False, noise_max=0.2)(b, torch.Generator().manual_seed(0))
+    a = Augment(rotate=False, reflect=False, noise_max=0.2, noise_share=0.3)(b, torch.Generator().manual_seed(0))
+    moved = (a.obs - b.obs).abs().amax((1, 2))  # the identity transform itself moves positions by float rounding
+    noisy = torch.stack([(moved[b.frame_index == f] > 1e-4).any() for f in range(b.n_frames)])
+    assert 40 < int(noisy.sum()) < 80  # about 30 % of the scenes
+    assert float(moved[~noisy[b.frame_index]].max()) < 1e-5  # the others clean
+    # a share of 1 draws nothing more: the same random stream, the same noise as without the option
+    assert torch.equal(Augment(rotate=False, reflect=False, noise_max=0.2, noise_share=1.0)(
+        b, torch.Generator().manual_seed(0)).obs, same.obs)
+    with pytest.raises(ValueError, match="aug_noise_share"):
+        train.TrainOptions(aug_noise_share=1.5)
+
+
 def test_val_noise_selects_on_noisy_inputs_and_trains_the_same(trained, synth_sets, tmp_path):
     from pishgu_edge.evaluate import noisy_windows
     noisy = train.fit(replace(OPTS, val_noise=0.3), synth_sets["train"], synth_sets["val"], DOM, tmp_path / "n",
