@@ -134,8 +134,8 @@ class TrainOptions:
         return Augment(rotate="rotate" in parts, reflect="reflect" in parts, scale=self.aug_scale,
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
                        noise_corr=self.aug_noise_corr, noise_share=self.aug_noise_share, smooth=self.aug_smooth,
-                       bend=self.aug_bend,
-                       bend_share=self.aug_bend_share, reverse=self.aug_reverse, stretch=self.aug_stretch)
+                       bend=self.aug_bend, bend_share=self.aug_bend_share, reverse=self.aug_reverse,
+                       stretch=self.aug_stretch)
 
 
 # --------------------------------------------------------------------------------------------

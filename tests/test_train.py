@@ -208,6 +208,24 @@ def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
     np.testing.assert_allclose(blended.predict(frame), want, atol=1e-4)
 
 
+@pytest.mark.skipif(not (SHARED.parent / "extra" / "vehicle" / "openacc").is_dir(),
+                    reason="../shared openacc data absent")
+def test_openacc_scenes_thins_its_training_part_and_is_recorded(capsys):
+    _, default, desc = train.load_data("vehicle", "us101", SHARED.parent)
+    _, more, more_desc = train.load_data("vehicle", "us101", SHARED.parent, openacc_scenes=1400)
+    assert "thinned to 700 / 100 scenes" in desc and "thinned to 1400 / 100 scenes" in more_desc
+    assert more["train"].n_scenes == default["train"].n_scenes + 700  # openacc's share only; val and test as before
+    assert (more["val"].n_samples, more["test"].n_samples) == (default["val"].n_samples, default["test"].n_samples)
+    with pytest.raises(ValueError, match="vehicle domain only"):
+        train.load_data("pedestrian", "dut", SHARED.parent, openacc_scenes=100)
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-scenes", "1400"])
+    assert train.command_of(args).endswith("--openacc-scenes 1400")
+    wrong = parser.parse_args(["train", "--domain", "pedestrian", "--openacc-scenes", "10"])
+    assert wrong.func(wrong) == 2 and "--openacc-scenes" in capsys.readouterr().err
+
+
 def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     o = train.TrainOptions(model=PishguConfig.edge(interaction=16, interaction_range=5.0))
     cfg = o.model_config(15, 25)
