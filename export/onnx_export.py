@@ -346,7 +346,8 @@ def _interaction_lists(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndar
                g.const([0, k_max, q]))  # (n, K, q): i's own row, constant column 0
     rel = g.op("Sub", g.op("Gather", table, nb.index, axis=0), own)  # (n, K, q): [j - i (2 each), 1]
     # d = [offset / range, relative vectors, 1] (width + 1) and its per-vector swap (y, -x); then
-    # local = d ux + swap(d) uy, the vectors in i's heading frame (the 1 kept by its own factor).
+    # local = d ux + swap(d) uy, the vectors in i's heading frame (the 1 kept by its own factor). The offsets come in
+    # exact (the runtime's, from float64), never from differences of absolute positions in float32.
     width = 2 + q - 1
     d_of_off, d_of_rel = np.zeros((2, width + 1)), np.zeros((q, width + 1))
     d_of_off[:, :2] = np.eye(2) / rng
