@@ -260,9 +260,8 @@ def noise_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> 
     if frame.neighbours is not None:
         nb = frame.neighbours
         count = g.op("ReduceSum", nb.valid, g.const([1]), keepdims=1)  # (n, 1)
-        listed = g.op("Mul", g.op("Gather", g.reshape(q, [-1]), nb.index, axis=0), nb.valid)  # (n, K)
-        mean = g.op("Div", g.op("Add", q, g.op("ReduceSum", listed, g.const([1]), keepdims=1)),
-                    g.op("Add", count, g.const(np.array(1.0))))
+        listed = neighbour_sum(g, q, 1, model.config.max_neighbours)  # (n, 1)
+        mean = g.op("Div", g.op("Add", q, listed), g.op("Add", count, g.const(np.array(1.0))))
     else:
         mean = g.op("ReduceMean", q, g.const([0]), keepdims=1)  # (1, 1): one frame, broadcast below
     level = g.op("Log", g.op("Add", mean, g.const(np.array(NOISE_TINY))))
