@@ -103,6 +103,9 @@ class TrainOptions:
     clip: float = field(default=1.0, metadata=field_help("gradient norm clip (0 = off)"))
     ema: float = field(default=0.0, metadata=field_help(
         "exponential moving average of weights per step (0 = off); validated and exported"))
+    ema_epochs: float = field(default=0.0, metadata=field_help(
+        "the same average with its horizon in epochs: per-step decay 1 - 1 / (this x steps per epoch), so "
+        "training sets of any size average the same share of their schedule (0 = off; not with --ema)"))
     threads: int = field(default=1, metadata=field_help("torch threads", reproduce=False))
 
     def __post_init__(self):
@@ -121,6 +124,8 @@ class TrainOptions:
             raise ValueError(f"val_noise must be a finite sigma >= 0, got {self.val_noise}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if not 0 <= self.ema_epochs < math.inf or (self.ema_epochs > 0 and self.ema > 0):
+            raise ValueError(f"ema_epochs must be a finite value >= 0, and not given with ema; got {self.ema_epochs}")
         self.augmenter()
 
     def model_config(self, t_in: int, t_out: int) -> PishguConfig:
@@ -347,9 +352,10 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
     n_par = count_parameters(model)
     if n_par > MAX_PARAMETERS:
         raise ValueError(f"{n_par} parameters > {MAX_PARAMETERS}")
-    ema = copy.deepcopy(model).eval() if o.ema > 0 else None
     opt = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     batcher = SceneBatcher(train_w, o.batch_scenes, shuffle=True, generator=gen)
+    decay = o.ema if o.ema > 0 else max(0.0, 1 - 1 / (o.ema_epochs * len(batcher))) if o.ema_epochs > 0 else 0.0
+    ema = copy.deepcopy(model).eval() if o.ema > 0 or o.ema_epochs > 0 else None
     sched = _scheduler(opt, o, len(batcher))
     aug = o.augmenter()
     # Selecting on noisy inputs favours the epochs that cope with a tracker, not those that fit clean labels.
@@ -399,7 +405,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
                 with torch.no_grad():
                     for pe, pm in zip(ema.state_dict().values(), model.state_dict().values()):
                         if pe.dtype.is_floating_point:
-                            pe.mul_(o.ema).add_(pm.detach(), alpha=1 - o.ema)
+                            pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
                         else:
                             pe.copy_(pm)
             total += loss.item() * len(b.obs)

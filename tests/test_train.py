@@ -330,6 +330,24 @@ def test_val_noise_selects_on_noisy_inputs_and_trains_the_same(trained, synth_se
         train.TrainOptions(val_noise=-1.0)
 
 
+def test_ema_epochs_sets_the_decay_from_the_steps_per_epoch(trained, synth_sets, tmp_path):
+    # 48 training scenes, 8 a step: 6 steps an epoch; 24 scenes: 3. A horizon of 2 epochs is 12 or 6 steps.
+    for scenes, steps in ((synth_sets["train"], 6), (synth_sets["train"].take_scenes(range(24)), 3)):
+        by_epochs = train.fit(replace(OPTS, ema_epochs=2.0), scenes, synth_sets["val"], DOM, tmp_path / f"e{steps}",
+                              progress=False, stop_after=2)
+        by_decay = train.fit(replace(OPTS, ema=1 - 1 / (2.0 * steps)), scenes, synth_sets["val"], DOM,
+                             tmp_path / f"d{steps}", progress=False, stop_after=2)
+        assert [r["val_ade"] for r in by_epochs.history] == [r["val_ade"] for r in by_decay.history]
+        for a, b in zip(by_epochs.model.state_dict().values(), by_decay.model.state_dict().values()):
+            assert torch.equal(a, b)
+        if steps == 6:  # the plain run's steps, but the average is what is validated
+            assert [r["loss"] for r in by_epochs.history] == [r["loss"] for r in trained.history[:2]]
+            assert by_epochs.history[0]["val_ade"] != trained.history[0]["val_ade"]
+    for bad in ({"ema_epochs": -1.0}, {"ema_epochs": math.inf}, {"ema_epochs": 2.0, "ema": 0.9}):
+        with pytest.raises(ValueError, match="ema_epochs"):
+            train.TrainOptions(**bad)
+
+
 def test_blend_is_an_export_setting_recorded_in_the_command():
     parser = argparse.ArgumentParser()
     train.add_cli(parser.add_subparsers(dest="command"))
