@@ -18,7 +18,9 @@ observed and future positions alike) with torch ops on the batch:
 * optional stretch along a scene's road axis (distances along it times (1 + stretch)^u, u uniform in [-1, 1],
   offsets across it kept), so speeds and gaps beyond the training roads' own keep their time gaps and lanes,
 * optional bend (a scene's road axis laid onto a circular arc of a curvature uniform in [-bend, bend] 1/m, every
-  subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves,
+  subject with it: distances along the axis kept at the axis, lateral offsets kept), so straight roads teach curves;
+  ``bend_accel`` bounds it by the lateral acceleration of the scene's fastest track (curvature times speed squared),
+  as road design bounds a curve's radius by the speed driven on it, so fast roads do not learn hard turns,
 * optional observation noise (observed steps only; targets clean): sigma per coordinate, or a level drawn
   per scene uniformly in [0, noise_max] so one model sees clean and tracker-like inputs (``noise_share``: the
   probability that a scene is noisy at all); ``noise_corr`` mixes in temporally correlated jitter (an AR(1) series of
@@ -131,6 +133,8 @@ class Augment:
     smooth: float = 0.0  # per scene, a Gaussian time smoothing of width uniform in [0, smooth] steps
     bend: float = 0.0  # per scene, the road laid onto an arc of curvature uniform in [-bend, bend] (1/m)
     bend_share: float = 1.0  # the probability that a scene is bent at all (the rest keep their straight roads)
+    bend_accel: float = 0.0  # the bend's curvature range scaled down to at most this over the fastest speed squared
+    #                          (position units per step squared; 0 = off)
     reverse: float = 0.0  # per scene, the probability that its whole window is read backwards in time
     stretch: float = 0.0  # per scene, distances along the road x (1 + stretch)^u, u uniform in [-1, 1]
 
@@ -179,6 +183,10 @@ class Augment:
             curvature = (torch.rand(s, generator=g, dtype=dtype) * 2 - 1) * self.bend
             if self.bend_share < 1:  # drawn only then, so recipes without it keep their random stream
                 curvature = curvature * (torch.rand(s, generator=g, dtype=dtype) < self.bend_share).to(dtype)
+            if self.bend_accel > 0:  # scales the draw (draws nothing), so the random stream is the one without it
+                speed = (fut[:, -1] - obs[:, 0]).norm(dim=-1) / (obs.shape[1] + fut.shape[1] - 1)  # per step
+                fastest = torch.zeros(s, dtype=dtype).scatter_reduce(0, fi, speed, "amax")
+                curvature = curvature * (self.bend_accel / (self.bend * fastest ** 2).clamp_min(1e-30)).clamp(max=1)
             axis = road_axis(obs, fut, fi, s)
             whole = bend_onto_arc(torch.cat([obs, fut], 1), centre[fi], axis[fi], curvature[fi])
             obs, fut = whole[:, :n_obs], whole[:, n_obs:]

@@ -84,6 +84,9 @@ class TrainOptions:
         "per scene, the road laid onto an arc of curvature uniform in [-this, this] 1/m (curves from straight roads)"))
     aug_bend_share: float = field(default=1.0, metadata=field_help(
         "the probability that a scene is bent by --aug-bend (the others keep their straight roads)"))
+    aug_bend_accel: float = field(default=0.0, metadata=field_help(
+        "m/s^2: per scene, the bend's curvature range scaled down so that its fastest track turns at most this "
+        "hard (curvature x speed^2), as curves are built for the speeds driven on them (0 = off)"))
     aug_reverse: float = field(default=0.0, metadata=field_help(
         "per scene, the probability of reading its whole window backwards in time (one source's speed changes, "
         "e.g. slowing down towards signals, not learnt as a rule)"))
@@ -118,6 +121,8 @@ class TrainOptions:
         for name in ("aug_reverse", "aug_bend_share", "aug_noise_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} is a probability in [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.aug_bend_accel < math.inf:
+            raise ValueError(f"aug_bend_accel must be a finite value >= 0, got {self.aug_bend_accel}")
         if not 0 <= self.aug_stretch < math.inf:
             raise ValueError(f"aug_stretch must be a finite value >= 0, got {self.aug_stretch}")
         if not 0 <= self.val_noise < math.inf:
@@ -131,7 +136,8 @@ class TrainOptions:
     def model_config(self, t_in: int, t_out: int) -> PishguConfig:
         return replace(self.model, t_in=t_in, t_out=t_out)
 
-    def augmenter(self) -> Augment:
+    def augmenter(self, fps: float = 1.0) -> Augment:
+        """The scene augmentation; `fps` turns --aug-bend-accel (m/s^2) into the per-step units it works in."""
         parts = {p.strip() for p in self.augment.split(",") if p.strip()} - {"none"}
         unknown = parts - {"rotate", "reflect"}
         if unknown:
@@ -140,7 +146,7 @@ class TrainOptions:
                        translate=self.aug_translate, noise=self.aug_noise, noise_max=self.aug_noise_max,
                        noise_corr=self.aug_noise_corr, noise_share=self.aug_noise_share, smooth=self.aug_smooth,
                        bend=self.aug_bend, bend_share=self.aug_bend_share, reverse=self.aug_reverse,
-                       stretch=self.aug_stretch)
+                       stretch=self.aug_stretch, bend_accel=self.aug_bend_accel / fps ** 2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -357,7 +363,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
     decay = o.ema if o.ema > 0 else max(0.0, 1 - 1 / (o.ema_epochs * len(batcher))) if o.ema_epochs > 0 else 0.0
     ema = copy.deepcopy(model).eval() if o.ema > 0 or o.ema_epochs > 0 else None
     sched = _scheduler(opt, o, len(batcher))
-    aug = o.augmenter()
+    aug = o.augmenter(dom.fps)
     # Selecting on noisy inputs favours the epochs that cope with a tracker, not those that fit clean labels.
     judged_val = noisy_windows(val_w, o.val_noise, seed=0) if o.val_noise > 0 else val_w
     start_epoch, history = 0, []

@@ -413,6 +413,32 @@ def test_bend_share_leaves_the_other_scenes_straight():
     with pytest.raises(ValueError, match="aug_bend_share"):
         train.TrainOptions(aug_bend_share=-0.1)
 
+def test_bend_accel_bounds_the_turns_of_fast_scenes_and_leaves_slow_ones():
+    from export.data import Batch
+
+    t = torch.arange(40, dtype=torch.float64)[:, None]
+    speeds = torch.tensor([0.5, 1.0, 3.0], dtype=torch.float64).repeat(100)  # m per step: 5, 10, 30 m/s at 10 Hz
+    scenes = torch.stack([torch.cat([v * t, torch.full_like(t, 50.0 * i)], 1) for i, v in enumerate(speeds)])
+    b = Batch(scenes[:, :15], scenes[:, 15:], torch.arange(300), 300)
+
+    def turns(accel):
+        a = Augment(rotate=False, reflect=False, bend=0.01, bend_accel=accel)(b, torch.Generator().manual_seed(2))
+        whole = torch.cat([a.obs, a.fut], 1)
+        second = whole[:, 2:] - 2 * whole[:, 1:-1] + whole[:, :-2]  # lateral acceleration per step^2 on an arc
+        return whole, second.norm(dim=-1).amax(1)
+
+    free, free_turn = turns(0.0)
+    capped, capped_turn = turns(0.02)  # 2 m/s^2 at 10 Hz: binds above sqrt(0.02 / 0.01) = 1.41 m per step
+    slow, fast = speeds < 1.4, speeds > 1.4
+    torch.testing.assert_close(capped[slow], free[slow])  # the same draws: slow scenes untouched
+    assert float(capped_turn[fast].max()) <= 0.02 * 1.001 < float(free_turn[fast].max())
+    torch.testing.assert_close(capped_turn[fast], free_turn[fast] * 0.02 / (0.01 * 9.0), rtol=1e-3, atol=1e-9)
+    opts = train.TrainOptions(aug_bend=0.01, aug_bend_accel=2.0)
+    assert opts.augmenter(10.0).bend_accel == pytest.approx(0.02)  # m/s^2 to per-step units
+    with pytest.raises(ValueError, match="aug_bend_accel"):
+        train.TrainOptions(aug_bend_accel=-1.0)
+
+
 def test_stretch_scales_speeds_and_gaps_along_the_road_and_keeps_the_lanes():
     from export.data import Batch, road_axis, stretch_along
 
