@@ -559,14 +559,16 @@ class Pishgu(nn.Module):
             offsets = (offsets[..., :1] * u[:, None] + offsets[..., 1:] * left[:, None]) * inv[:, None]
         return last + offsets
 
-    def forward(self, positions, frame_index=None, n_frames: int | None = None, neighbours=None, context=None):
+    def forward(self, positions, frame_index=None, n_frames: int | None = None, neighbours=None, context=None,
+                with_base: bool = False):
         """positions (n, T_in, 2) absolute, oldest first -> absolute future positions (n, T_out, 2).
 
         frame_index (n,) long assigns subjects to frames when a batch holds several (n_frames of them);
         neighbours (n, K) long, -1 padded, the lists of a model with a radius (computed when not given);
         context (m, T_in, 2): further subjects of the one frame that every subject's GIN sum sees but that
         are not predicted (`PishguConfig.takes_context`): predicting a frame in parts with the rest as
-        context gives the whole frame's prediction.
+        context gives the whole frame's prediction. with_base (training only) also returns the kinematic base
+        alone as absolute positions, the prediction without the residual (needs cv_residual).
         """
         _, h2, h3 = conv_rows(self.config.t_in)
         if neighbours is None:
@@ -582,9 +584,13 @@ class Pishgu(nn.Module):
         h = self.cbam2(self.pair_conv(h, self.conv2Db, h2))
         h = self.cbam3(self.pair_conv(h, self.conv2Dc, h3))
         offsets = self.head(h).cumsum(1)
-        if self.config.cv_residual:
-            offsets = offsets + self.kinematic_base(x, h)
-        return self.blend(self.from_frame(offsets, undo, positions), positions)
+        base = self.kinematic_base(x, h) if self.config.cv_residual else None
+        future = self.blend(self.from_frame(offsets if base is None else offsets + base, undo, positions), positions)
+        if with_base:
+            if base is None:
+                raise ValueError("with_base needs a model with cv_residual")
+            return future, self.from_frame(base, undo, positions)
+        return future
 
     def blend(self, future, positions):
         """(1 - w) future + w baseline(positions), the baseline linear in the track relative to its last position."""

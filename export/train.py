@@ -106,6 +106,10 @@ class TrainOptions:
     clip: float = field(default=1.0, metadata=field_help("gradient norm clip (0 = off)"))
     ema: float = field(default=0.0, metadata=field_help(
         "exponential moving average of weights per step (0 = off); validated and exported"))
+    base_loss: float = field(default=0.0, metadata=field_help(
+        "weight of a second loss on the kinematic base alone (the prediction without its residual), so the "
+        "kinematic choice itself learns the best baseline for each window's noise rather than leaving it to the "
+        "residual (0 = off; needs --kinematic-choice)"))
     ema_epochs: float = field(default=0.0, metadata=field_help(
         "the same average with its horizon in epochs: per-step decay 1 - 1 / (this x steps per epoch), so "
         "training sets of any size average the same share of their schedule (0 = off; not with --ema)"))
@@ -129,8 +133,10 @@ class TrainOptions:
             raise ValueError(f"val_noise must be a finite sigma >= 0, got {self.val_noise}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if not 0 <= self.base_loss < math.inf or (self.base_loss > 0 and not self.model.kinematic_choice):
+            raise ValueError(f"base_loss must be finite, >= 0 and needs a kinematic_choice, got {self.base_loss}")
         if not 0 <= self.ema_epochs < math.inf or (self.ema_epochs > 0 and self.ema > 0):
-            raise ValueError(f"ema_epochs must be a finite value >= 0, and not given with ema; got {self.ema_epochs}")
+            raise ValueError(f"ema_epochs must be a finite value >= 0, and not given with ema, got {self.ema_epochs}")
         self.augmenter()
 
     def model_config(self, t_in: int, t_out: int) -> PishguConfig:
@@ -399,8 +405,13 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
         total, count = 0.0, 0
         for b in batcher:
             b = aug(b, gen)
-            pred = model(b.obs, b.frame_index, b.n_frames)
-            loss = loss_fn(pred, b.fut, o.loss, o.huber_beta)
+            if o.base_loss > 0:
+                pred, base = model(b.obs, b.frame_index, b.n_frames, with_base=True)
+                loss = loss_fn(pred, b.fut, o.loss, o.huber_beta) + o.base_loss * loss_fn(base, b.fut, o.loss,
+                                                                                          o.huber_beta)
+            else:
+                pred = model(b.obs, b.frame_index, b.n_frames)
+                loss = loss_fn(pred, b.fut, o.loss, o.huber_beta)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if o.clip > 0:

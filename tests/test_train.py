@@ -348,6 +348,34 @@ def test_ema_epochs_sets_the_decay_from_the_steps_per_epoch(trained, synth_sets,
             train.TrainOptions(**bad)
 
 
+def test_base_loss_adds_the_kinematic_base_alone_to_the_loss(synth_sets, tmp_path):
+    from export.model import Pishgu
+
+    mixed = replace(OPTS, model=replace(OPTS.model, kinematic_choice="cv1,cv7,ca3", frame="heading"))
+    val, obs = synth_sets["val"], torch.from_numpy(synth_sets["val"].obs)
+    scenes = (torch.from_numpy(val.scene), val.n_scenes)
+    # the base is the prediction without its residual: exactly the future of a model whose residual is scaled to 0
+    torch.manual_seed(0)
+    model = Pishgu(replace(mixed.model_config(8, 12), residual_scale=0.0)).eval()
+    with torch.no_grad():
+        future, base = model(obs, *scenes, with_base=True)
+        torch.testing.assert_close(base, future, rtol=0, atol=0)
+    run = train.fit(replace(mixed, base_loss=1.0), synth_sets["train"], val, DOM, tmp_path / "b", progress=False)
+    plain = train.fit(mixed, synth_sets["train"], val, DOM, tmp_path / "p", progress=False)
+    with torch.no_grad():
+        future, base = run.model(obs, *scenes, with_base=True)
+        torch.testing.assert_close(future, run.model(obs, *scenes))  # the same prediction, with the base beside it
+    assert not torch.allclose(future, base)  # a residual was learnt
+    assert all(a["val_ade"] != b["val_ade"] for a, b in zip(run.history, plain.history))  # other steps
+    assert run.history[0]["loss"] > plain.history[0]["loss"]  # the base's own loss is in it
+    with pytest.raises(ValueError, match="base_loss"):
+        train.TrainOptions(base_loss=1.0)  # the default model has no kinematic choice
+    with pytest.raises(ValueError, match="base_loss"):
+        replace(mixed, base_loss=-1.0)
+    with pytest.raises(ValueError, match="with_base"):  # no base without a residual over one
+        Pishgu(replace(OPTS.model_config(8, 12), cv_residual=False, frame="absolute"))(obs, with_base=True)
+
+
 def test_blend_is_an_export_setting_recorded_in_the_command():
     parser = argparse.ArgumentParser()
     train.add_cli(parser.add_subparsers(dest="command"))
