@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("held_out", choices=["us101", "lankershim", "peachtree", "openacc"])
     parser.add_argument("models", nargs="+", help="ONNX files or bundled model names")
     parser.add_argument("--baselines", default="cv1,cv4,ca4,ca7")
+    parser.add_argument("--average", action="store_true", help="add a row for the mean of the models' predictions")
     parser.add_argument("--data-root", default="../shared/data")
     args = parser.parse_args(argv)
     dom, sets, _ = load_data("vehicle", args.held_out, Path(args.data_root))
@@ -49,6 +50,8 @@ def main(argv=None) -> int:
     for model in args.models:
         p = Predictor(model, threads=1)
         rows[model] = np.concatenate([p.predict(w.obs[a:b]) for a, b in zip(w.scene_starts[:-1], w.scene_starts[1:])])
+    if args.average:
+        rows["average of the models"] = np.mean([rows[m] for m in args.models], axis=0)
     for name in args.baselines.split(","):
         rows[name] = baseline_predict(name, obs, dom.t_out)
     print(f"{args.held_out}: {len(obs)} windows, errors at the last step ({dom.t_out / dom.fps:g} s), metres")
