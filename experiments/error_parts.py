@@ -4,7 +4,8 @@ Each window's frame is its 4-step velocity (the model's own heading frame): "alo
 the error to its left. Per model file (an ONNX file or a bundled name) on one held-out source's windows (clean
 inputs, one `Predictor.predict` call per scene), at the last future step: mean |along| and |across| error, the mean
 signed across drift of the prediction, and by speed bin (the 4-step speed) |across| error and |along| error, beside
-the same figures of each baseline.
+the same figures of each baseline. `all` scores the US-101 test scenarios (what a model trained on all sources is
+tested on).
 
     python experiments/error_parts.py us101 runs/robust/vAZ-us101_s0/vehicle-us101.onnx [--baselines cv1,ca4]
 """
@@ -37,7 +38,8 @@ def parts(pred: np.ndarray, obs: np.ndarray, fut: np.ndarray, fps: float) -> dic
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("held_out", choices=["us101", "lankershim", "peachtree", "openacc"])
+    parser.add_argument("held_out", choices=["us101", "lankershim", "peachtree", "openacc", "all"],
+                        help="the source held out (its windows are scored), or all: the US-101 test scenarios")
     parser.add_argument("models", nargs="+", help="ONNX files or bundled model names")
     parser.add_argument("--baselines", default="cv1,cv4,ca4,ca7")
     parser.add_argument("--average", action="store_true", help="add a row for the mean of the models' predictions")
