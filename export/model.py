@@ -27,6 +27,7 @@ project's own variant (see `PishguConfig.edge()`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -39,6 +40,7 @@ from pishgu_edge.neighbours import neighbour_lists
 
 FRAMES = ("absolute", "last", "heading")
 POOLS = ("sum", "max")
+NOISE_MEASURES = ("line", "jerk")
 
 
 def field_help(text: str, **extra) -> dict:
@@ -110,6 +112,12 @@ class PishguConfig:
     # a steady walker behind a jittery tracker from a turning one behind a clean one.
     noise_context: bool = field(default=False, metadata=field_help(
         "feed log(mean line-fit residual over the subject and its neighbours) into the GIN output (0 = off)"))
+    # A line's residual also grows with a clean track's acceleration and curvature; third differences vanish on
+    # any constant-acceleration track and measure the tracker alone.
+    noise_measure: str = field(default="line", metadata=field_help(
+        "noise_context's per-track measure: line (RMS residual about the least-squares line) or jerk (RMS third "
+        "difference / sqrt(20), the sigma of white noise; zero on any constant-acceleration track)",
+        choices=NOISE_MEASURES))
     # A forecast combination, set after training (export/train.py --blend, chosen on held-out data sets by
     # experiments/blend.py): the output is (1 - w) x the network's + w x a simple baseline's. Behind a tracker the
     # network and a long-window CV err differently, and their mix beats both.
@@ -124,6 +132,8 @@ class PishguConfig:
     def __post_init__(self):
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.noise_measure not in NOISE_MEASURES:
+            raise ValueError(f"noise_measure must be one of {NOISE_MEASURES}, got {self.noise_measure!r}")
         if self.t_in < 4 or conv_rows(self.t_in)[2] != 1:
             raise ValueError(f"t_in={self.t_in} must leave one row after three stride-2 convolutions (4 <= t_in "
                              "<= 15 and the like)")
@@ -313,6 +323,17 @@ def line_residual_map(t_in: int) -> np.ndarray:
     return np.kron(residual, np.eye(2))
 
 
+def noise_measure_map(t_in: int, measure: str = "line") -> np.ndarray:
+    """(2 T_in, W): a flat track @ this = the values whose RMS is `measure`: the residual about the least-squares
+    line, or the third differences scaled by 1 / sqrt(20) (white noise of sigma per coordinate: RMS sigma)."""
+    if measure == "line":
+        return line_residual_map(t_in)
+    third = np.zeros((t_in - 3, t_in))
+    for s in range(t_in - 3):
+        third[s, s:s + 4] = np.array([-1.0, 3.0, -3.0, 1.0]) / math.sqrt(20.0)
+    return np.kron(third.T, np.eye(2))
+
+
 def frame_pairs(n: int, frame_index=None, n_frames: int | None = None):
     """(i, j) index pairs of distinct subjects in the same frame (all distinct pairs without an index)."""
     if frame_index is None:
@@ -403,8 +424,8 @@ class Pishgu(nn.Module):
             self.inter_out = nn.Linear(h, 2 * t)
         if c.noise_context:
             self.noise_in = nn.Linear(1, 2 * t)
-            self.register_buffer("line_residual", torch.tensor(line_residual_map(t), dtype=torch.float32),
-                                 persistent=False)
+            self.register_buffer("line_residual", torch.tensor(noise_measure_map(t, c.noise_measure),
+                                                               dtype=torch.float32), persistent=False)
         if c.kinematic_choice:
             self.choice = nn.Linear(256, len(c.choices))
             linear = [n for n in c.choices if is_linear(n)]

@@ -37,7 +37,7 @@ from pishgu_edge.card import CONTEXT_NAME, INPUT_NAME, NEIGHBOURS_NAME, OFFSETS_
 from pishgu_edge.metrics import TURN_TINY, is_linear, turn_steps
 from pishgu_edge.predictor import graph_feed
 
-from .model import CBAM, INTERACTION_TINY, NOISE_TINY, Pishgu, PishguConfig, conv_rows, line_residual_map
+from .model import CBAM, INTERACTION_TINY, NOISE_TINY, Pishgu, PishguConfig, conv_rows, noise_measure_map
 
 OPSET = 18
 POOL_FLOOR = -1e9  # added to padded neighbours' features before a max: below any real feature
@@ -252,10 +252,10 @@ def to_frame(g: _Graph, model: Pishgu, source: str = INPUT_NAME) -> FrameView:
 
 def noise_term(g: _Graph, model: Pishgu, frame: FrameView, into: np.ndarray) -> str:
     """`Pishgu.noise_term` times the linear map `into` (folded into its layer): the RMS of each track's residual
-    about its least-squares line (one product of the flat track), averaged over the subject and its listed
-    neighbours (a masked gather-sum) or over the frame, then log and one affine map."""
+    about its least-squares line or of its scaled third differences (one product of the flat track), averaged over
+    the subject and its listed neighbours (a masked gather-sum) or over the frame, then log and one affine map."""
     t = model.config.t_in
-    residual = g.op("MatMul", frame.flat, g.const(line_residual_map(t), "line_residual"))
+    residual = g.op("MatMul", frame.flat, g.const(noise_measure_map(t, model.config.noise_measure), "noise_measure"))
     q = g.op("Sqrt", g.op("ReduceMean", g.op("Mul", residual, residual), g.const([1]), keepdims=1))  # (n, 1)
     if frame.neighbours is not None:
         nb = frame.neighbours

@@ -205,3 +205,26 @@ def test_the_acceleration_input_sees_the_leader_brake():
     assert (terms[True][0] - terms[True][1]).abs().max() > 1e-4
     with pytest.raises(ValueError, match="interaction_accel"):
         PishguConfig.edge(15, 25, interaction=8, interaction_accel=True)
+
+
+def test_the_jerk_noise_measure_ignores_constant_acceleration_and_reads_white_noise():
+    from export.model import noise_measure_map
+
+    t = np.arange(15, dtype=np.float64)
+    rng = np.random.default_rng(0)
+    for measure, clean_level in (("jerk", 0.0), ("line", None)):
+        m = noise_measure_map(15, measure)
+        accelerating = np.stack([3.0 * t + 0.05 * t ** 2, -1.0 + 0.02 * t ** 2], 1).reshape(1, -1)
+
+        def rms(flat, m=m):
+            return float(np.sqrt(np.mean(np.square(flat @ m), axis=1)).mean())
+
+        if clean_level is not None:
+            assert rms(accelerating) == pytest.approx(clean_level, abs=1e-12)  # any constant acceleration: 0
+        else:
+            assert rms(accelerating) > 0.01  # the line's residual reads the acceleration as noise
+        noisy = accelerating + rng.normal(0, 0.05, (4000, 30))
+        if measure == "jerk":
+            assert rms(noisy) == pytest.approx(0.05, rel=0.03)  # white noise of sigma: RMS sigma
+    with pytest.raises(ValueError, match="noise_measure"):
+        PishguConfig.edge(8, 12, noise_context=True, noise_measure="median")

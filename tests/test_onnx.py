@@ -75,10 +75,13 @@ def _trained_looking(config, seed=0):
                       max_neighbours=6),  # the lane window under the sum
     PishguConfig.edge(15, 25, velocity_steps=4, interaction=8, interaction_pool="max", interaction_range=3.0,
                       interaction_lane=0.5, negative_slope=0.0, neighbour_radius=4.0, max_neighbours=4),  # ReLU
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4", noise_context=True,
+                      noise_measure="jerk", neighbour_radius=4.0, max_neighbours=4),
+    PishguConfig.edge(8, 12, noise_context=True, noise_measure="jerk"),  # averaged over the frame
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
                  f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}-{c.interaction_pool}"
-                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}")
+                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}-{c.noise_measure}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
