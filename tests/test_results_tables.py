@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-RECIPE = "vBS"  # the protocol's choice (benchmarks/ablation.md), shipped as `vehicle`
+RECIPE = "vBV"  # the protocol's choice (benchmarks/ablation.md), shipped as `vehicle`
 
 
 def _figures():
@@ -54,7 +54,7 @@ def test_the_bundled_vehicle_card_carries_the_choices_lodo_figures():
     card = Predictor("vehicle").spec
     lodo, out = card.metrics["lodo"], _figures()
     assert lodo["recipe"] == RECIPE
-    assert "--noise-measure jerk" in card.train_command and "--split all" in card.train_command
+    assert all(flag in card.train_command for flag in ("--noise-measure jerk", "--ema-epochs 18", "--split all"))
     for held, entry in out["sets"].items():
         for sigma, cell in entry["sigma"].items():
             got = lodo["sets"][held]["sigma"][sigma]
