@@ -111,7 +111,8 @@ class PishguConfig:
     # about a least-squares line through its window, averaged over it and its neighbours (or its frame), tells
     # a steady walker behind a jittery tracker from a turning one behind a clean one.
     noise_context: bool = field(default=False, metadata=field_help(
-        "feed log(mean line-fit residual over the subject and its neighbours) into the GIN output (0 = off)"))
+        "feed log(the mean noise measure (noise_measure) over the subject and its neighbours) into the GIN output "
+        "(0 = off)"))
     # A line's residual also grows with a clean track's acceleration and curvature; third differences vanish on
     # any constant-acceleration track and measure the tracker alone.
     noise_measure: str = field(default="line", metadata=field_help(
@@ -424,8 +425,8 @@ class Pishgu(nn.Module):
             self.inter_out = nn.Linear(h, 2 * t)
         if c.noise_context:
             self.noise_in = nn.Linear(1, 2 * t)
-            self.register_buffer("line_residual", torch.tensor(noise_measure_map(t, c.noise_measure),
-                                                               dtype=torch.float32), persistent=False)
+            self.register_buffer("noise_map", torch.tensor(noise_measure_map(t, c.noise_measure), dtype=torch.float32),
+                                 persistent=False)
         if c.kinematic_choice:
             self.choice = nn.Linear(256, len(c.choices))
             linear = [n for n in c.choices if is_linear(n)]
@@ -460,13 +461,13 @@ class Pishgu(nn.Module):
         return torch.from_numpy(lists).to(positions.device)
 
     def noise_term(self, positions, frame_index=None, n_frames=None, neighbours=None):
-        """(n, 2 T_in) added to the GIN output: a learned map of log(the RMS residual about each subject's
-        least-squares line, averaged over the subject and its listed neighbours, or over its frame); None when
-        the config has no noise_context."""
+        """(n, 2 T_in) added to the GIN output: a learned map of log(each subject's noise measure, the RMS of its
+        residual about its least-squares line or of its scaled third differences (`noise_measure_map`), averaged over
+        the subject and its listed neighbours, or over its frame); None when the config has no noise_context."""
         if not self.config.noise_context:
             return None
         n = positions.shape[0]
-        q = (positions.reshape(n, -1) @ self.line_residual).square().mean(1, keepdim=True).sqrt()  # (n, 1)
+        q = (positions.reshape(n, -1) @ self.noise_map).square().mean(1, keepdim=True).sqrt()  # (n, 1)
         if neighbours is not None:
             valid = (neighbours >= 0).to(q.dtype)
             others = (q[neighbours.clamp_min(0), 0] * valid).sum(1, keepdim=True)

@@ -366,7 +366,9 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
         raise ValueError(f"{n_par} parameters > {MAX_PARAMETERS}")
     opt = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     batcher = SceneBatcher(train_w, o.batch_scenes, shuffle=True, generator=gen)
-    decay = o.ema if o.ema > 0 else max(0.0, 1 - 1 / (o.ema_epochs * len(batcher))) if o.ema_epochs > 0 else 0.0
+    decay = o.ema
+    if o.ema_epochs > 0:  # a horizon of ema_epochs epochs of this training set's steps
+        decay = max(0.0, 1 - 1 / (o.ema_epochs * len(batcher)))
     ema = copy.deepcopy(model).eval() if o.ema > 0 or o.ema_epochs > 0 else None
     sched = _scheduler(opt, o, len(batcher))
     aug = o.augmenter(dom.fps)
