@@ -20,6 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 from export.train import load_data  # noqa: E402
 from pishgu_edge import Predictor  # noqa: E402
+from pishgu_edge.evaluate import predict_windows  # noqa: E402
 from pishgu_edge.metrics import baseline_predict  # noqa: E402
 
 SPEED_BINS = ((0, 2), (2, 6), (6, 10), (10, 15), (15, 60))  # m/s
@@ -50,8 +51,7 @@ def main(argv=None) -> int:
     obs, fut = w.obs.astype(np.float64), w.fut.astype(np.float64)
     rows = {}
     for model in args.models:
-        p = Predictor(model, threads=1)
-        rows[model] = np.concatenate([p.predict(w.obs[a:b]) for a, b in zip(w.scene_starts[:-1], w.scene_starts[1:])])
+        rows[model] = predict_windows(Predictor(model, threads=1).predict, w)
     if args.average:
         rows["average of the models"] = np.mean([rows[m] for m in args.models], axis=0)
     for name in args.baselines.split(","):

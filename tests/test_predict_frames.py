@@ -24,7 +24,8 @@ def assert_same(got, want, atol=1e-6):
 def rounding(predictor):
     """1e-6, or 1e-5 for `vehicle` (the kinematic mix, the lane window and the max-pooled neighbour term on top of
     the GIN): another grouping of rows in one onnxruntime call moves its outputs by up to 1.5e-5 m, one float32 step
-    of those coordinates, within 1e-5 + 1e-6 x |value| (measured on the eleventh session's file; 4e-6 m before)."""
+    of those coordinates, within 1e-5 + 1e-6 x |value| (measured on the eleventh and twelfth sessions' files; 4e-6 m
+    before)."""
     return 1e-5 if predictor.spec.name == "vehicle" else 1e-6
 
 

@@ -258,8 +258,8 @@ def test_coasting_stops_at_the_prediction_horizon_and_never_extrapolates():
 def test_a_large_frame_runs_in_row_blocks_with_the_same_result(model, monkeypatch):
     """Frames beyond BLOCK_ROWS run block by block (bounded memory); each block carries its rows' neighbours, so
     every subject gets what the whole frame gives it (documented to float32 rounding: bit-equal for most models, and
-    for `vehicle` two coordinates in 35,000 one float32 step apart, as another batch size may sum in another order;
-    measured on the eleventh session's file)."""
+    for `vehicle` up to a few coordinates in 35,000 one float32 step apart, as another batch size may sum in another
+    order: two on the eleventh session's file, none on the twelfth's, measured)."""
     import pishgu_edge.predictor as predictor_module
 
     p = Predictor(model)
