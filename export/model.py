@@ -41,6 +41,7 @@ from pishgu_edge.neighbours import neighbour_lists
 FRAMES = ("absolute", "last", "heading")
 POOLS = ("sum", "max")
 NOISE_MEASURES = ("line", "jerk")
+KINEMATIC_AXES = ("joint", "separate")
 
 
 def field_help(text: str, **extra) -> dict:
@@ -107,6 +108,11 @@ class PishguConfig:
     kinematic_choice: str = field(default="", metadata=field_help(
         "comma list of baselines (pishgu_edge.metrics: cv<k>, ca<k>, ct<k>) whose per-subject softmax mix, chosen by "
         "the network, replaces constant velocity under the residual (needs cv_residual; empty = off)"))
+    # A car's best guess along the lane (constant acceleration while it brakes) is not its best across it (it keeps
+    # its lane): in the heading frame the mix can weigh the baselines separately for each axis.
+    kinematic_axes: str = field(default="joint", metadata=field_help(
+        "joint: one mix of kinematic_choice for both coordinates; separate: one along the heading and one across it "
+        "(needs frame='heading')", choices=KINEMATIC_AXES))
     # Behind a tracker the noise level is a property of the camera, not of one track: each subject's residual
     # about a least-squares line through its window, averaged over it and its neighbours (or its frame), tells
     # a steady walker behind a jittery tracker from a turning one behind a clean one.
@@ -163,6 +169,11 @@ class PishguConfig:
                 parse_baseline(name)  # an InputError (a ValueError) naming the bad entry
             if len(set(self.choices)) != len(self.choices):
                 raise ValueError(f"kinematic_choice repeats a name: {self.kinematic_choice!r}")
+        if self.kinematic_axes not in KINEMATIC_AXES:
+            raise ValueError(f"kinematic_axes must be one of {KINEMATIC_AXES}, got {self.kinematic_axes!r}")
+        if self.kinematic_axes == "separate" and (not self.kinematic_choice or self.frame != "heading"):
+            raise ValueError("kinematic_axes='separate' needs a kinematic_choice and frame='heading' (its axes are "
+                             "along and across the heading)")
         if not 0 <= self.blend_weight < 1 or bool(self.blend_weight) != bool(self.blend_baseline):
             raise ValueError("blend_weight must be in [0, 1), and > 0 exactly when a blend_baseline is named")
         if self.blend_baseline:
@@ -428,7 +439,7 @@ class Pishgu(nn.Module):
             self.register_buffer("noise_map", torch.tensor(noise_measure_map(t, c.noise_measure), dtype=torch.float32),
                                  persistent=False)
         if c.kinematic_choice:
-            self.choice = nn.Linear(256, len(c.choices))
+            self.choice = nn.Linear(256, len(c.choices) * (2 if c.kinematic_axes == "separate" else 1))
             linear = [n for n in c.choices if is_linear(n)]
             self.register_buffer("kinematics", kinematic_maps(linear, t, c.t_out), persistent=False)
         if c.blend_baseline:
@@ -557,11 +568,12 @@ class Pishgu(nn.Module):
         if not c.kinematic_choice:
             steps = torch.arange(1, c.t_out + 1, dtype=x.dtype)[:, None]
             return steps * ((x[:, -1] - x[:, -1 - c.velocity_steps]) / c.velocity_steps)[:, None]
-        weights = torch.softmax(self.choice(h[:, 0]), -1)  # (n, C)
+        axes = 2 if c.kinematic_axes == "separate" else 1  # the layer's first C outputs weigh along, the next across
+        weights = torch.softmax(self.choice(h[:, 0]).reshape(len(x), axes, -1), -1).expand(-1, 2, -1)  # (n, 2, C)
         linear = iter(torch.einsum("cti,nid->cntd", self.kinematics, x))
         turning = iter(turning_offsets(x, k, c.t_out) for k in c.turn_steps)
         candidates = torch.stack([next(linear if is_linear(n) else turning) for n in c.choices], 1)  # (n, C, T, 2)
-        return torch.einsum("nc,nctd->ntd", weights, candidates)
+        return torch.einsum("ndc,nctd->ntd", weights, candidates)
 
     def head(self, h):
         """The 1x1 conv on the last one-row map (n, 1, 256) -> future steps (n, T_out, 2)."""

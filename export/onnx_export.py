@@ -562,8 +562,13 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
     # the linear candidates come first, then the turning ones; the choice layer's rows follow that order
     order = [i for i, n in enumerate(c.choices) if is_linear(n)] + [i for i, n in enumerate(c.choices)
                                                                     if not is_linear(n)]
-    logits = g.gemm(features, _np(model.choice.weight)[order].T, _np(model.choice.bias)[order], name="choice")
-    weights = g.op("Softmax", logits, axis=-1)  # (n, C)
+    n_choices, separate = len(c.choices), c.kinematic_axes == "separate"
+    per_axis = []  # (n, C) softmax weights: one for both axes, or along then across
+    for axis in range(2 if separate else 1):
+        rows = [axis * n_choices + i for i in order]
+        logits = g.gemm(features, _np(model.choice.weight)[rows].T, _np(model.choice.bias)[rows], name="choice")
+        per_axis.append(g.op("Softmax", logits, axis=-1))
+    weights = per_axis[0] if not separate else g.op("Concat", *per_axis, axis=1)  # (n, C) or (n, 2 C)
     n_lin = len(maps)
     mix = None
     if n_lin:  # sum_c w_c (src @ M_c), each map of rank r_c <= 3 (CV, CA) as M_c = E_c A_c: the weights scale the
@@ -574,16 +579,27 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
             r = int((sv > sv[0] * 1e-12).sum())
             lows.append(frame.pre @ np.kron(vt[:r].T, np.eye(2)))  # (src width, 2 r)
             highs.append(np.kron((u[:, :r] * sv[:r]).T, np.eye(2)))  # (2 r, 2 T_out)
-        w_tile = np.zeros((len(c.choices), sum(low.shape[1] for low in lows)))
+        # src @ E_c's columns are (factor, coordinate) pairs: a weight scales all of them, or per axis its own
+        w_tile = np.zeros((len(per_axis) * n_choices, sum(low.shape[1] for low in lows)))
         start = 0
         for m, low in enumerate(lows):
-            w_tile[m, start: start + low.shape[1]] = 1.0
+            if separate:
+                w_tile[m, start: start + low.shape[1]: 2] = 1.0
+                w_tile[n_choices + m, start + 1: start + low.shape[1]: 2] = 1.0
+            else:
+                w_tile[m, start: start + low.shape[1]] = 1.0
             start += low.shape[1]
         scaled = g.op("Mul", g.op("MatMul", frame.src, g.const(np.concatenate(lows, 1), "kinematics_in")),
                       g.op("MatMul", weights, g.const(w_tile, "choice_tile")))
         mix = g.op("MatMul", scaled, g.const(np.concatenate(highs), "kinematics_out"))
-    for m, k in enumerate(c.turn_steps, start=n_lin):  # (n, 1) weight x (n, 2 T_out) candidate
-        part = g.op("Mul", g.rows(weights, m, m + 1), turning_candidate(g, frame, k, c.t_in, c.t_out))
+    for m, k in enumerate(c.turn_steps, start=n_lin):  # (n, 1) weight (per axis: (n, 2 T_out)) x candidate
+        if separate:
+            pick = np.zeros((2 * n_choices, 2 * c.t_out))
+            pick[m, 0::2], pick[n_choices + m, 1::2] = 1.0, 1.0
+            weight = g.op("MatMul", weights, g.const(pick, "turn_weight"))
+        else:
+            weight = g.rows(weights, m, m + 1)
+        part = g.op("Mul", weight, turning_candidate(g, frame, k, c.t_in, c.t_out))
         mix = part if mix is None else g.op("Add", mix, part)
     return mix
 

@@ -78,10 +78,14 @@ def _trained_looking(config, seed=0):
     PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4", noise_context=True,
                       noise_measure="jerk", neighbour_radius=4.0, max_neighbours=4),
     PishguConfig.edge(8, 12, noise_context=True, noise_measure="jerk"),  # averaged over the frame
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4,ca7", kinematic_axes="separate",
+                      noise_context=True, noise_measure="jerk", interaction=8, interaction_pool="max",
+                      interaction_range=3.0, interaction_lane=0.5, neighbour_radius=4.0, max_neighbours=4),
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,ct4,ca4,ct7", kinematic_axes="separate"),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
                  f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}-{c.interaction_pool}"
-                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}-{c.noise_measure}")
+                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}-{c.noise_measure}-{c.kinematic_axes}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
@@ -261,6 +265,37 @@ def test_the_kinematic_choice_mixes_the_runtimes_baselines():
     np.testing.assert_allclose(model(x).detach().numpy(), want, atol=2e-4)
     proto = build_graph(model)
     assert compare(model, proto, sizes=(1, 3))["rel"] < 1e-4
+
+
+def test_separate_axes_weigh_the_baselines_along_and_across_the_heading_apart():
+    """With kinematic_axes='separate' and the residual at zero, a choice layer that favours ca4 along the heading and
+    ct4 across it predicts ca4's future along the 4-step heading and ct4's across it, in torch and in the graph."""
+    from pishgu_edge.metrics import baseline_predict
+
+    config = PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,ca4,ct4", kinematic_axes="separate",
+                               residual_scale=0.0)
+    model = _trained_looking(config)
+    assert model.choice.out_features == 6
+    torch.nn.init.zeros_(model.choice.weight)
+    with torch.no_grad():
+        model.choice.bias.copy_(torch.tensor([0.0, 40.0, 0.0, 0.0, 0.0, 40.0]))  # along: ca4; across: ct4
+    t = torch.arange(15, dtype=torch.float32)[:, None]
+    x = torch.cat([t * 1.2 + 0.03 * t * t, 0.5 * t + 0.02 * t * t], 1)[None].repeat(3, 1, 1)
+    x = x + torch.randn(3, 1, 2) * 5
+    obs = x.numpy().astype(np.float64)
+    heading = obs[:, -1] - obs[:, -5]
+    u = heading / np.linalg.norm(heading, axis=1, keepdims=True)
+    left = np.stack([-u[:, 1], u[:, 0]], 1)
+    along = ((baseline_predict("ca4", obs, 25) - obs[:, -1:]) * u[:, None]).sum(-1, keepdims=True)
+    across = ((baseline_predict("ct4", obs, 25) - obs[:, -1:]) * left[:, None]).sum(-1, keepdims=True)
+    want = obs[:, -1:] + along * u[:, None] + across * left[:, None]
+    got = model(x).detach().numpy()
+    np.testing.assert_allclose(got, want, atol=2e-4)
+    assert np.abs(got - baseline_predict("ca4", obs, 25)).max() > 0.1  # the two axes' baselines do differ here
+    assert compare(model, build_graph(model), sizes=(1, 3, 158))["rel"] < 1e-4
+    for bad in ({"kinematic_choice": ""}, {"frame": "last"}, {"kinematic_axes": "both"}):
+        with pytest.raises(ValueError, match="kinematic_axes"):
+            replace(config, **bad)
 
 
 def test_the_blend_mixes_the_network_with_the_runtimes_baseline():
