@@ -113,6 +113,9 @@ class PishguConfig:
     kinematic_axes: str = field(default="joint", metadata=field_help(
         "joint: one mix of kinematic_choice for both coordinates; separate: one along the heading and one across it "
         "(needs frame='heading')", choices=KINEMATIC_AXES))
+    kinematic_across: str = field(default="", metadata=field_help(
+        "comma list, a subset of kinematic_choice: the only baselines of the across mix (needs kinematic_axes="
+        "separate; empty = all of kinematic_choice)"))
     # Behind a tracker the noise level is a property of the camera, not of one track: each subject's residual
     # about a least-squares line through its window, averaged over it and its neighbours (or its frame), tells
     # a steady walker behind a jittery tracker from a turning one behind a clean one.
@@ -174,6 +177,13 @@ class PishguConfig:
         if self.kinematic_axes == "separate" and (not self.kinematic_choice or self.frame != "heading"):
             raise ValueError("kinematic_axes='separate' needs a kinematic_choice and frame='heading' (its axes are "
                              "along and across the heading)")
+        if self.kinematic_across:
+            across = self.across_choices
+            if self.kinematic_axes != "separate":
+                raise ValueError("kinematic_across needs kinematic_axes='separate'")
+            if not set(across) <= set(self.choices) or len(set(across)) != len(across):
+                raise ValueError(f"kinematic_across must name distinct baselines of kinematic_choice "
+                                 f"{self.choices}, got {self.kinematic_across!r}")
         if not 0 <= self.blend_weight < 1 or bool(self.blend_weight) != bool(self.blend_baseline):
             raise ValueError("blend_weight must be in [0, 1), and > 0 exactly when a blend_baseline is named")
         if self.blend_baseline:
@@ -199,6 +209,12 @@ class PishguConfig:
     def choices(self) -> tuple:
         """The baselines of kinematic_choice, in order."""
         return tuple(n.strip() for n in self.kinematic_choice.split(",") if n.strip())
+
+    @property
+    def across_choices(self) -> tuple:
+        """The baselines of the across mix (kinematic_axes='separate'), in order: kinematic_across, else all."""
+        named = tuple(n.strip() for n in self.kinematic_across.split(",") if n.strip())
+        return named or self.choices
 
     @property
     def turn_steps(self) -> tuple:
@@ -439,7 +455,9 @@ class Pishgu(nn.Module):
             self.register_buffer("noise_map", torch.tensor(noise_measure_map(t, c.noise_measure), dtype=torch.float32),
                                  persistent=False)
         if c.kinematic_choice:
-            self.choice = nn.Linear(256, len(c.choices) * (2 if c.kinematic_axes == "separate" else 1))
+            # one logit per baseline; with separate axes those of the along mix, then those of the across mix
+            across = len(c.across_choices) if c.kinematic_axes == "separate" else 0
+            self.choice = nn.Linear(256, len(c.choices) + across)
             linear = [n for n in c.choices if is_linear(n)]
             self.register_buffer("kinematics", kinematic_maps(linear, t, c.t_out), persistent=False)
         if c.blend_baseline:
@@ -568,8 +586,14 @@ class Pishgu(nn.Module):
         if not c.kinematic_choice:
             steps = torch.arange(1, c.t_out + 1, dtype=x.dtype)[:, None]
             return steps * ((x[:, -1] - x[:, -1 - c.velocity_steps]) / c.velocity_steps)[:, None]
-        axes = 2 if c.kinematic_axes == "separate" else 1  # the layer's first C outputs weigh along, the next across
-        weights = torch.softmax(self.choice(h[:, 0]).reshape(len(x), axes, -1), -1).expand(-1, 2, -1)  # (n, 2, C)
+        logits = self.choice(h[:, 0])
+        n_choices = len(c.choices)
+        weights = torch.softmax(logits[:, :n_choices], -1)[:, None].expand(-1, 2, -1)  # (n, axis, C)
+        if c.kinematic_axes == "separate":  # the across weights, zero for baselines outside kinematic_across
+            slots = torch.tensor([c.choices.index(n) for n in c.across_choices])
+            across = torch.softmax(logits[:, n_choices:], -1)
+            across = torch.zeros_like(logits[:, :n_choices]).index_copy(1, slots, across)
+            weights = torch.stack([weights[:, 0], across], 1)
         linear = iter(torch.einsum("cti,nid->cntd", self.kinematics, x))
         turning = iter(turning_offsets(x, k, c.t_out) for k in c.turn_steps)
         candidates = torch.stack([next(linear if is_linear(n) else turning) for n in c.choices], 1)  # (n, C, T, 2)

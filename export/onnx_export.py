@@ -563,12 +563,17 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
     order = [i for i, n in enumerate(c.choices) if is_linear(n)] + [i for i, n in enumerate(c.choices)
                                                                     if not is_linear(n)]
     n_choices, separate = len(c.choices), c.kinematic_axes == "separate"
-    per_axis = []  # (n, C) softmax weights: one for both axes, or along then across
-    for axis in range(2 if separate else 1):
-        rows = [axis * n_choices + i for i in order]
-        logits = g.gemm(features, _np(model.choice.weight)[rows].T, _np(model.choice.bias)[rows], name="choice")
-        per_axis.append(g.op("Softmax", logits, axis=-1))
-    weights = per_axis[0] if not separate else g.op("Concat", *per_axis, axis=1)  # (n, C) or (n, 2 C)
+    # the weights' columns: (candidate's place in `order`, axis: None for both), and the choice layer's rows
+    columns, rows = [(p, None if not separate else 0) for p in range(n_choices)], list(order)
+    per_axis = [slice(0, n_choices)]
+    if separate:  # the across mix over kinematic_across, in the same order
+        across = [p for p, i in enumerate(order) if c.choices[i] in c.across_choices]
+        columns += [(p, 1) for p in across]
+        rows += [n_choices + c.across_choices.index(c.choices[order[p]]) for p in across]
+        per_axis.append(slice(n_choices, len(rows)))
+    w, b = _np(model.choice.weight)[rows], _np(model.choice.bias)[rows]
+    weights = [g.op("Softmax", g.gemm(features, w[part].T, b[part], name="choice"), axis=-1) for part in per_axis]
+    weights = weights[0] if len(weights) == 1 else g.op("Concat", *weights, axis=1)  # (n, columns)
     n_lin = len(maps)
     mix = None
     if n_lin:  # sum_c w_c (src @ M_c), each map of rank r_c <= 3 (CV, CA) as M_c = E_c A_c: the weights scale the
@@ -580,22 +585,20 @@ def kinematic_base(g: _Graph, model: Pishgu, frame: FrameView, features: str) ->
             lows.append(frame.pre @ np.kron(vt[:r].T, np.eye(2)))  # (src width, 2 r)
             highs.append(np.kron((u[:, :r] * sv[:r]).T, np.eye(2)))  # (2 r, 2 T_out)
         # src @ E_c's columns are (factor, coordinate) pairs: a weight scales all of them, or per axis its own
-        w_tile = np.zeros((len(per_axis) * n_choices, sum(low.shape[1] for low in lows)))
-        start = 0
-        for m, low in enumerate(lows):
-            if separate:
-                w_tile[m, start: start + low.shape[1]: 2] = 1.0
-                w_tile[n_choices + m, start + 1: start + low.shape[1]: 2] = 1.0
-            else:
-                w_tile[m, start: start + low.shape[1]] = 1.0
-            start += low.shape[1]
+        starts = np.cumsum([0] + [low.shape[1] for low in lows])
+        w_tile = np.zeros((len(columns), starts[-1]))
+        for col, (p, axis) in enumerate(columns):
+            if p < n_lin:
+                w_tile[col, starts[p] + (axis or 0): starts[p + 1]: 1 if axis is None else 2] = 1.0
         scaled = g.op("Mul", g.op("MatMul", frame.src, g.const(np.concatenate(lows, 1), "kinematics_in")),
                       g.op("MatMul", weights, g.const(w_tile, "choice_tile")))
         mix = g.op("MatMul", scaled, g.const(np.concatenate(highs), "kinematics_out"))
     for m, k in enumerate(c.turn_steps, start=n_lin):  # (n, 1) weight (per axis: (n, 2 T_out)) x candidate
-        if separate:
-            pick = np.zeros((2 * n_choices, 2 * c.t_out))
-            pick[m, 0::2], pick[n_choices + m, 1::2] = 1.0, 1.0
+        if separate:  # its along weight on the x columns, its across weight (if any) on the y columns
+            pick = np.zeros((len(columns), 2 * c.t_out))
+            for col, (p, axis) in enumerate(columns):
+                if p == m:
+                    pick[col, axis::2] = 1.0
             weight = g.op("MatMul", weights, g.const(pick, "turn_weight"))
         else:
             weight = g.rows(weights, m, m + 1)

@@ -82,10 +82,15 @@ def _trained_looking(config, seed=0):
                       noise_context=True, noise_measure="jerk", interaction=8, interaction_pool="max",
                       interaction_range=3.0, interaction_lane=0.5, neighbour_radius=4.0, max_neighbours=4),
     PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,ct4,ca4,ct7", kinematic_axes="separate"),
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,ct4,ca4,cv8,ct7", kinematic_axes="separate",
+                      kinematic_across="ct7,cv8,cv1"),
+    PishguConfig.edge(15, 25, velocity_steps=4, kinematic_choice="cv1,cv4,ca4,ca7", kinematic_axes="separate",
+                      kinematic_across="cv4", noise_context=True, noise_measure="jerk"),
 ], ids=lambda c: f"{c.frame}-{c.t_in}-cv{int(c.cv_residual)}-act{int(c.output_activation)}-int{c.interaction}"
                  f"-r{c.neighbour_radius:g}-s{c.speed_floor:g}-v{c.velocity_steps}-k{len(c.choices)}"
                  f"-n{int(c.noise_context)}-b{c.blend_baseline}{c.blend_weight:g}-{c.interaction_pool}"
-                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}-{c.noise_measure}-{c.kinematic_axes}")
+                 f"-l{c.interaction_lane:g}-a{int(c.interaction_accel)}-{c.noise_measure}-{c.kinematic_axes}"
+                 f"{len(c.across_choices) if c.kinematic_axes == 'separate' else ''}")
 def test_export_matches_torch_for_every_n(tmp_path, config):
     model = _trained_looking(config)
     path = tmp_path / "m.onnx"
@@ -293,8 +298,21 @@ def test_separate_axes_weigh_the_baselines_along_and_across_the_heading_apart():
     np.testing.assert_allclose(got, want, atol=2e-4)
     assert np.abs(got - baseline_predict("ca4", obs, 25)).max() > 0.1  # the two axes' baselines do differ here
     assert compare(model, build_graph(model), sizes=(1, 3, 158))["rel"] < 1e-4
+    # kinematic_across limits the across mix: with cv1 its only baseline, the across offsets are cv1's exactly
+    limited = Pishgu(replace(config, kinematic_across="cv1")).eval()
+    assert limited.choice.out_features == 4
+    torch.nn.init.zeros_(limited.choice.weight)
+    with torch.no_grad():
+        limited.choice.bias.copy_(torch.tensor([0.0, 40.0, 0.0, 0.0]))  # along: ca4; across: cv1, the only one
+    want = obs[:, -1:] + along * u[:, None] + (
+        (baseline_predict("cv1", obs, 25) - obs[:, -1:]) * left[:, None]).sum(-1, keepdims=True) * left[:, None]
+    np.testing.assert_allclose(limited(x).detach().numpy(), want, atol=2e-4)
     for bad in ({"kinematic_choice": ""}, {"frame": "last"}, {"kinematic_axes": "both"}):
         with pytest.raises(ValueError, match="kinematic_axes"):
+            replace(config, **bad)
+    for bad in ({"kinematic_across": "cv8"}, {"kinematic_across": "cv1,cv1"},
+                {"kinematic_across": "cv1", "kinematic_axes": "joint"}):
+        with pytest.raises(ValueError, match="kinematic_across"):
             replace(config, **bad)
 
 
