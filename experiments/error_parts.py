@@ -8,6 +8,9 @@ the same figures of each baseline. `all` scores the US-101 test scenarios (what 
 tested on).
 
     python experiments/error_parts.py us101 runs/robust/vAZ-us101_s0/vehicle-us101.onnx [--baselines cv1,ca4]
+
+`--base RUN/best.pt` adds, for a checkpoint with a residual, the prediction of its kinematic base alone (the
+weighted mix of baselines, without the residual; `Pishgu.forward(with_base=True)`), beside the full one.
 """
 import argparse
 import sys
@@ -37,6 +40,23 @@ def parts(pred: np.ndarray, obs: np.ndarray, fut: np.ndarray, fps: float) -> dic
             "speed": np.linalg.norm(v4, axis=1) * fps}
 
 
+def full_and_base(checkpoint: str, windows):
+    """A checkpoint's predictions on the windows (per scene) with and without its residual."""
+    import torch
+
+    from export.model import Pishgu, PishguConfig
+
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    model = Pishgu(PishguConfig(**saved["config"])).eval()
+    model.load_state_dict(saved["model"])
+    full, base = np.empty(windows.fut.shape), np.empty(windows.fut.shape)
+    with torch.no_grad():
+        for scene in windows.scenes():
+            f, b = model(torch.from_numpy(scene.obs.astype(np.float32)), with_base=True)
+            full[windows.scene_slice(scene.index)], base[windows.scene_slice(scene.index)] = f.numpy(), b.numpy()
+    return full, base
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("held_out", choices=["us101", "lankershim", "peachtree", "openacc", "all"],
@@ -44,6 +64,8 @@ def main(argv=None) -> int:
     parser.add_argument("models", nargs="+", help="ONNX files or bundled model names")
     parser.add_argument("--baselines", default="cv1,cv4,ca4,ca7")
     parser.add_argument("--average", action="store_true", help="add a row for the mean of the models' predictions")
+    parser.add_argument("--base", action="append", default=[], metavar="CHECKPOINT",
+                        help="a training checkpoint (best.pt): rows for its prediction and its kinematic base alone")
     parser.add_argument("--data-root", default="../shared/data")
     args = parser.parse_args(argv)
     dom, sets, _ = load_data("vehicle", args.held_out, Path(args.data_root))
@@ -54,6 +76,8 @@ def main(argv=None) -> int:
         rows[model] = predict_windows(Predictor(model, threads=1).predict, w)
     if args.average:
         rows["average of the models"] = np.mean([rows[m] for m in args.models], axis=0)
+    for checkpoint in args.base:
+        rows[f"{checkpoint} (full)"], rows[f"{checkpoint} (base)"] = full_and_base(checkpoint, w)
     for name in args.baselines.split(","):
         rows[name] = baseline_predict(name, obs, dom.t_out)
     print(f"{args.held_out}: {len(obs)} windows, errors at the last step ({dom.t_out / dom.fps:g} s), metres")
@@ -65,7 +89,8 @@ def main(argv=None) -> int:
         for lo, hi in SPEED_BINS:
             m = (f["speed"] >= lo) & (f["speed"] < hi)
             by_speed.append(f"{f['across'][m].mean():.3f}/{f['along'][m].mean():.3f} (n {m.sum()})" if m.any() else "-")
-        label = Path(name).parent.name if Path(name).is_file() else name  # a run folder's name, or the model's
+        path, _, part = name.partition(" (")
+        label = Path(path).parent.name + (f" ({part}" if part else "") if Path(path).is_file() else name
         print(f"{label[:40]:40s} {f['ade'].mean():6.3f} {f['along'].mean():8.3f} {f['across'].mean():8.3f} "
               f"{f['drift'].mean():+7.3f}  " + "  ".join(by_speed))
     return 0
