@@ -588,16 +588,16 @@ class Pishgu(nn.Module):
             return steps * ((x[:, -1] - x[:, -1 - c.velocity_steps]) / c.velocity_steps)[:, None]
         logits = self.choice(h[:, 0])
         n_choices = len(c.choices)
-        weights = torch.softmax(logits[:, :n_choices], -1)[:, None].expand(-1, 2, -1)  # (n, axis, C)
-        if c.kinematic_axes == "separate":  # the across weights, zero for baselines outside kinematic_across
-            slots = torch.tensor([c.choices.index(n) for n in c.across_choices])
-            across = torch.softmax(logits[:, n_choices:], -1)
-            across = torch.zeros_like(logits[:, :n_choices]).index_copy(1, slots, across)
-            weights = torch.stack([weights[:, 0], across], 1)
+        weights = torch.softmax(logits[:, :n_choices], -1)  # (n, C)
         linear = iter(torch.einsum("cti,nid->cntd", self.kinematics, x))
         turning = iter(turning_offsets(x, k, c.t_out) for k in c.turn_steps)
         candidates = torch.stack([next(linear if is_linear(n) else turning) for n in c.choices], 1)  # (n, C, T, 2)
-        return torch.einsum("ndc,nctd->ntd", weights, candidates)
+        if c.kinematic_axes == "joint":
+            return torch.einsum("nc,nctd->ntd", weights, candidates)
+        # separate: the across weights, zero for baselines outside kinematic_across
+        slots = torch.tensor([c.choices.index(n) for n in c.across_choices])
+        across = torch.zeros_like(weights).index_copy(1, slots, torch.softmax(logits[:, n_choices:], -1))
+        return torch.einsum("ndc,nctd->ntd", torch.stack([weights, across], 1), candidates)  # d: along, across
 
     def head(self, h):
         """The 1x1 conv on the last one-row map (n, 1, 256) -> future steps (n, T_out, 2)."""
