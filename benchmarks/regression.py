@@ -18,7 +18,13 @@ on 158-subject frames, all through the public ``Predictor``.
 
 Exit status 1 when a case's ratio exceeds its baseline by more than the tolerance (default 30%,
 stored in the baseline), 0 otherwise; a case much faster than its baseline is reported (refresh
-the baseline then). Runs in a few seconds.
+the baseline then). Runs in about 15 s (`--repeat` measurements, their median per case).
+
+The ratio still depends on the CPU for graphs of many small memory-bound nodes: the same `vehicle`
+file reads 4.17 on one AMD EPYC host and 4.4-6.8 on a family-26 EPYC. So the baseline keeps one
+entry per CPU (`hosts`, keyed by model name, family and model number, see `cpu_signature`); a CPU
+without its own entry is compared, case by case, with the highest ratio any known CPU has, a
+coarser guard that does not fail on a new kind of machine for being that machine.
 
 ``--slowdown F`` runs the model F times per timed frame: a known injected regression, used by
 tests/test_regression.py to show that the check fails (F=3) and passes otherwise. ``--model``
@@ -126,6 +132,42 @@ def _machine() -> dict:
     return {"cpu": cpu_model(), "onnxruntime": ort.__version__, "python": platform.python_version()}
 
 
+def cpu_signature(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name with its family and model numbers where /proc/cpuinfo gives them: two
+    generations that share a marketing name ("AMD EPYC" in a VM) differ there."""
+    from pishgu_edge.timing import cpu_model
+
+    fields = {}
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if key in ("cpu family", "model") and key not in fields:
+                    fields[key] = value.strip()
+                if not line.strip() and fields:  # the first processor's block is enough
+                    break
+    except OSError:
+        pass
+    numbers = ", ".join(f"{k} {fields[k]}" for k in ("cpu family", "model") if k in fields)
+    return f"{cpu_model()} ({numbers})" if numbers else cpu_model()
+
+
+def baseline_for(data: dict, signature: str) -> tuple:
+    """(cases, where) the check compares with: this CPU's own entry, else per case the highest ratio
+    of every known entry (the top-level `cases` count as one: the first baseline, before `hosts`)."""
+    hosts = data.get("hosts", {})
+    if signature in hosts:
+        return hosts[signature]["cases"], f"this CPU's baseline ({signature})"
+    entries = [data.get("cases", {})] + [h["cases"] for h in hosts.values()]
+    merged = {}
+    for cases in entries:
+        for case, v in cases.items():
+            if case not in merged or v["ratio"] > merged[case]["ratio"]:
+                merged[case] = v
+    return merged, f"no baseline for this CPU ({signature}): the highest of {len(entries)} known"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--baseline", type=Path, default=BASELINE)
@@ -134,20 +176,32 @@ def main(argv=None) -> int:
     parser.add_argument("--slowdown", type=int, default=1, metavar="F", help="inject: run the model F times per frame")
     parser.add_argument("--model", help="model file or name to use for every case instead of the bundled ones")
     parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--repeat", type=int, default=5, metavar="R",
+                        help="measure R times and take each case's median (a model's time drifts over seconds on a "
+                             "shared VM, which interleaving within one measurement does not cancel; default 5)")
     args = parser.parse_args(argv)
     started = time.perf_counter()
-    measured = measure(args.model, max(1, args.slowdown), args.rounds)
-    if args.update_baseline:
-        data = {"tolerance": args.tolerance if args.tolerance is not None else TOLERANCE,
-                "cases": {k: {"ratio": round(v["ratio"], 4), "model_ms": round(v["model_ms"], 4)}
-                          for k, v in measured.items()},
-                "machine": _machine(), "updated": time.strftime("%Y-%m-%d"),
-                "how": "python benchmarks/regression.py --update-baseline"}
+    runs = [measure(args.model, max(1, args.slowdown), args.rounds) for _ in range(max(1, args.repeat))]
+    measured = {case: {key: float(np.median([r[case][key] for r in runs])) for key in runs[0][case]}
+                for case in runs[0]}
+    signature = cpu_signature()
+    if args.update_baseline:  # this CPU's entry; the other CPUs' entries stay
+        try:
+            data = json.loads(args.baseline.read_text())
+        except (OSError, ValueError):
+            data = {}
+        cases = {k: {"ratio": round(v["ratio"], 4), "model_ms": round(v["model_ms"], 4)} for k, v in measured.items()}
+        entry = {"cases": cases, "machine": _machine(), "updated": time.strftime("%Y-%m-%d")}
+        if args.tolerance is not None or "tolerance" not in data:
+            data["tolerance"] = args.tolerance if args.tolerance is not None else TOLERANCE
+        data.setdefault("cases", cases)  # a new file: its first entry is also the top-level one
+        data.setdefault("hosts", {})[signature] = entry
+        data["how"] = "python benchmarks/regression.py --update-baseline"
         args.baseline.write_text(json.dumps(data, indent=2) + "\n")
         for case, v in measured.items():
             print(f"{case}: ratio {v['ratio']:.3f} (model {v['model_ms']:.4f} ms, "
                   f"reference {v['reference_ms']:.4f} ms)")
-        print(f"baseline written to {args.baseline}")
+        print(f"baseline for {signature} written to {args.baseline}")
         return 0
     try:
         baseline = json.loads(args.baseline.read_text())
@@ -155,9 +209,11 @@ def main(argv=None) -> int:
         print(f"cannot read baseline {args.baseline}: {e}; create it with --update-baseline", file=sys.stderr)
         return 2
     tolerance = args.tolerance if args.tolerance is not None else float(baseline.get("tolerance", TOLERANCE))
+    cases, where = baseline_for(baseline, signature)
+    print(f"latency regression check against {where}")
     failed = []
     for case, v in measured.items():
-        base = baseline.get("cases", {}).get(case)
+        base = cases.get(case)
         if base is None:
             print(f"{case}: ratio {v['ratio']:.3f}, no baseline (run --update-baseline)")
             continue
