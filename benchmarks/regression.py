@@ -18,7 +18,7 @@ on 158-subject frames, all through the public ``Predictor``.
 
 Exit status 1 when a case's ratio exceeds its baseline by more than the tolerance (default 30%,
 stored in the baseline), 0 otherwise; a case much faster than its baseline is reported (refresh
-the baseline then). Runs in about 15 s (`--repeat` measurements, their median per case).
+the baseline then). Runs in 5-10 s (`--repeat` measurements, their median per case).
 
 The ratio still depends on the CPU for graphs of many small memory-bound nodes: the same `vehicle`
 file reads 4.17 on one AMD EPYC host and 4.4-6.8 on a family-26 EPYC. So the baseline keeps one
