@@ -43,6 +43,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from pishgu_edge.timing import cpu_signature  # noqa: E402  (one baseline per CPU signature)
+
 BASELINE = ROOT / "benchmarks" / "latency_baseline.json"
 # `vehicle` is what `pishgu-edge bench --domain ngsim` runs (neighbour lists, lane window, kinematic mix on top of
 # the paper's network): its own case, so a slowdown of those parts shows too.
@@ -130,27 +132,6 @@ def _machine() -> dict:
     from pishgu_edge.timing import cpu_model
 
     return {"cpu": cpu_model(), "onnxruntime": ort.__version__, "python": platform.python_version()}
-
-
-def cpu_signature(cpuinfo: str = "/proc/cpuinfo") -> str:
-    """The CPU's model name with its family and model numbers where /proc/cpuinfo gives them: two
-    generations that share a marketing name ("AMD EPYC" in a VM) differ there."""
-    from pishgu_edge.timing import cpu_model
-
-    fields = {}
-    try:
-        with open(cpuinfo) as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                key = key.strip().lower()
-                if key in ("cpu family", "model") and key not in fields:
-                    fields[key] = value.strip()
-                if not line.strip() and fields:  # the first processor's block is enough
-                    break
-    except OSError:
-        pass
-    numbers = ", ".join(f"{k} {fields[k]}" for k in ("cpu family", "model") if k in fields)
-    return f"{cpu_model()} ({numbers})" if numbers else cpu_model()
 
 
 def baseline_for(data: dict, signature: str) -> tuple:

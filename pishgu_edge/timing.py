@@ -34,8 +34,8 @@ try:
 except ImportError:  # not on Windows
     resource = None
 
-__all__ = ["frame_sizes", "synthetic_frames", "Timing", "time_calls", "interleaved", "cpu_model", "peak_rss_mb",
-           "data_frames", "percentiles", "time_frames", "frame_summary", "measure_predictor"]
+__all__ = ["frame_sizes", "synthetic_frames", "Timing", "time_calls", "interleaved", "cpu_model", "cpu_signature",
+           "peak_rss_mb", "data_frames", "percentiles", "time_frames", "frame_summary", "measure_predictor"]
 
 # Typical speed (units per second) and scene size (units) of synthetic subjects.
 _SPEED = {("vehicles", "m"): 15.0, ("pedestrians", "m"): 1.3, ("pedestrians", "px"): 20.0}
@@ -145,16 +145,33 @@ def interleaved(fns: Mapping[Hashable, Callable[..., Any]], rounds: int, calls: 
 # --------------------------------------------------------------------------------------------
 # The machine
 # --------------------------------------------------------------------------------------------
-def cpu_model() -> str:
-    """The CPU's model name, as far as the platform tells."""
+def _cpuinfo(keys: Sequence[str], path: str = "/proc/cpuinfo") -> Dict[str, str]:
+    """The first value of each of `keys` (lower case) in /proc/cpuinfo; none where it is not there."""
+    found: Dict[str, str] = {}
     try:
-        with open("/proc/cpuinfo") as f:
+        with open(path) as f:
             for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if key in keys and key not in found:
+                    found[key] = value.strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine() or "unknown"
+    return found
+
+
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name, as far as the platform tells."""
+    return (_cpuinfo(("model name",), cpuinfo).get("model name") or platform.processor() or platform.machine()
+            or "unknown")
+
+
+def cpu_signature(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The model name with the family and model numbers where /proc/cpuinfo gives them: two CPU generations that
+    share a name ("AMD EPYC" in a VM) differ there (the latency guard keeps one baseline per signature)."""
+    fields = _cpuinfo(("cpu family", "model"), cpuinfo)
+    numbers = ", ".join(f"{k} {fields[k]}" for k in ("cpu family", "model") if k in fields)
+    return f"{cpu_model(cpuinfo)} ({numbers})" if numbers else cpu_model(cpuinfo)
 
 
 def peak_rss_mb() -> Optional[float]:

@@ -45,7 +45,7 @@ def test_cpu_signature_names_family_and_model(tmp_path):
     info.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
                     "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 99\nmodel\t\t: 9\n")
     assert regression.cpu_signature(str(info)).endswith("(cpu family 26, model 2)")
-    assert regression.cpu_signature(str(tmp_path / "missing")) == regression.cpu_signature(str(tmp_path / "none"))
+    assert "(cpu family" not in regression.cpu_signature(str(tmp_path / "missing"))  # the model name alone
 
 
 def test_baseline_is_this_cpus_else_the_highest_known():
