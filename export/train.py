@@ -48,6 +48,8 @@ US101_CSV = "ngsim_us101_commonroad/us101_scenarios.csv"
 LOSSES = ("l2", "l2sum", "l2final", "mse", "smoothl1")
 SCHEDULES = ("none", "cosine", "onecycle", "step")
 MAX_PARAMETERS = 150_000
+SPEED_BIN = 2.0  # width of --speed-balance's bins, in the domain's units per second
+SPEED_WEIGHT_CAP = 10.0  # no window weighs more than this many average windows (a bin of a few windows)
 VEHICLE_ROADS = ("us101",) + EXTRA_VEHICLE_SETS  # what the general vehicle model's LODO holds out
 # Per-domain defaults of the CLI (the shipped recipe): US-101 has ~10x fewer scenes per epoch.
 DOMAIN_DEFAULTS = {"eth_ucy": {"epochs": 60, "batch_scenes": 64},
@@ -113,6 +115,10 @@ class TrainOptions:
     ema_epochs: float = field(default=0.0, metadata=field_help(
         "the same average with its horizon in epochs: per-step decay 1 - 1 / (this x steps per epoch), so "
         "training sets of any size average the same share of their schedule (0 = off; not with --ema)"))
+    speed_balance: float = field(default=0.0, metadata=field_help(
+        "weight each training window by (share of its recorded speed's 2 m/s bin)^-this, mean 1, at most "
+        f"{SPEED_WEIGHT_CAP:g}: speeds that the training sources hold few of count as much as common ones "
+        "(0 = off, 1 = every speed bin weighs the same)"))
     threads: int = field(default=1, metadata=field_help("torch threads", reproduce=False))
 
     def __post_init__(self):
@@ -135,6 +141,8 @@ class TrainOptions:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         if not 0 <= self.base_loss < math.inf or (self.base_loss > 0 and not self.model.kinematic_choice):
             raise ValueError(f"base_loss must be finite, >= 0 and needs a kinematic_choice, got {self.base_loss}")
+        if not 0 <= self.speed_balance < math.inf:
+            raise ValueError(f"speed_balance must be a finite value >= 0, got {self.speed_balance}")
         if not 0 <= self.ema_epochs < math.inf or (self.ema_epochs > 0 and self.ema > 0):
             raise ValueError(f"ema_epochs must be a finite value >= 0, and not given with ema, got {self.ema_epochs}")
         self.augmenter()
@@ -285,7 +293,48 @@ def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
-def loss_fn(pred: torch.Tensor, true: torch.Tensor, kind: str, beta: float = 0.1) -> torch.Tensor:
+def recorded_speed(obs: torch.Tensor, fps: float) -> torch.Tensor:
+    """(n,) mean speed over the observed window, in units per second (the recording's, before augmentation)."""
+    return (obs[:, -1] - obs[:, 0]).norm(dim=-1) * (fps / (obs.shape[1] - 1))
+
+
+class SpeedWeights:
+    """Per-window loss weights (share of the window's speed bin)^-power over a training set, mean 1 there, capped."""
+
+    def __init__(self, train_w: Windows, fps: float, power: float):
+        self.fps, self.power = fps, power
+        bins = self._bins(recorded_speed(torch.from_numpy(np.asarray(train_w.obs, np.float32)), fps))
+        counts = torch.bincount(bins).double()
+        raw = (counts / counts.sum()).clamp_min(1e-12) ** -power
+        w = raw[bins]
+        for _ in range(3):  # normalise to mean 1 and cap; a few rounds settle both
+            raw = raw / w.mean()
+            raw = raw.clamp_max(SPEED_WEIGHT_CAP)
+            w = raw[bins]
+        self.per_bin = raw.float()
+
+    def _bins(self, speed: torch.Tensor) -> torch.Tensor:
+        return (speed / SPEED_BIN).floor().long().clamp_min(0)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        bins = self._bins(recorded_speed(obs, self.fps)).clamp_max(len(self.per_bin) - 1)
+        return self.per_bin[bins]
+
+
+def loss_fn(pred: torch.Tensor, true: torch.Tensor, kind: str, beta: float = 0.1,
+            weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The training loss; `weight` (n,) weighs each subject's share (mean 1 over the training set)."""
+    if weight is not None:
+        per_subject = {"l2": lambda d: d.mean(1), "l2sum": lambda d: d.sum(1),
+                       "l2final": lambda d: d.mean(1) + d[:, -1]}
+        if kind in per_subject:
+            d = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)
+            return (per_subject[kind](d) * weight).mean()
+        if kind == "mse":
+            return (((pred - true) ** 2).sum(-1).mean(1) * weight).mean()
+        if kind == "smoothl1":
+            return (F.smooth_l1_loss(pred, true, beta=beta, reduction="none").sum(-1).mean(1) * weight).mean()
+        raise ValueError(kind)
     if kind in ("l2", "l2sum", "l2final"):
         d = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)  # (n, T)
         if kind == "l2final":  # the horizon's end weighs as much as the whole path
@@ -372,6 +421,7 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
     ema = copy.deepcopy(model).eval() if o.ema > 0 or o.ema_epochs > 0 else None
     sched = _scheduler(opt, o, len(batcher))
     aug = o.augmenter(dom.fps)
+    speed_weights = SpeedWeights(train_w, dom.fps, o.speed_balance) if o.speed_balance > 0 else None
     # Selecting on noisy inputs favours the epochs that cope with a tracker, not those that fit clean labels.
     judged_val = noisy_windows(val_w, o.val_noise, seed=0) if o.val_noise > 0 else val_w
     start_epoch, history = 0, []
@@ -406,14 +456,15 @@ def fit(o: TrainOptions, train_w: Windows, val_w: Windows, dom: Domain, run_dir:
         t0 = time.perf_counter()
         total, count = 0.0, 0
         for b in batcher:
+            weight = None if speed_weights is None else speed_weights(b.obs)  # the recorded speed, not augmented
             b = aug(b, gen)
             if o.base_loss > 0:
                 pred, base = model(b.obs, b.frame_index, b.n_frames, with_base=True)
-                loss = loss_fn(pred, b.fut, o.loss, o.huber_beta) + o.base_loss * loss_fn(base, b.fut, o.loss,
-                                                                                          o.huber_beta)
+                loss = (loss_fn(pred, b.fut, o.loss, o.huber_beta, weight)
+                        + o.base_loss * loss_fn(base, b.fut, o.loss, o.huber_beta, weight))
             else:
                 pred = model(b.obs, b.frame_index, b.n_frames)
-                loss = loss_fn(pred, b.fut, o.loss, o.huber_beta)
+                loss = loss_fn(pred, b.fut, o.loss, o.huber_beta, weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if o.clip > 0:

@@ -376,6 +376,45 @@ def test_base_loss_adds_the_kinematic_base_alone_to_the_loss(synth_sets, tmp_pat
         Pishgu(replace(OPTS.model_config(8, 12), cv_residual=False, frame="absolute"))(obs, with_base=True)
 
 
+def test_speed_balance_weighs_rare_speeds_up_and_changes_training(synth_sets, tmp_path):
+    from types import SimpleNamespace
+
+    # 30 windows at 1 m/s (bin 0) and 10 at 3 m/s (bin 1), 2.5 Hz: shares 3/4 and 1/4
+    per_step = torch.tensor([1.0] * 30 + [3.0] * 10) / DOM.fps
+    obs = torch.zeros(40, 8, 2)
+    obs[:, :, 0] = per_step[:, None] * torch.arange(8.0)
+    torch.testing.assert_close(train.recorded_speed(obs, DOM.fps), per_step * DOM.fps)
+    balanced = train.SpeedWeights(SimpleNamespace(obs=obs.numpy()), DOM.fps, 1.0)
+    weight = balanced(obs)
+    # share^-1 normalised to mean 1: 2/3 and 2, so each bin weighs 20 windows in total
+    torch.testing.assert_close(weight, torch.tensor([2 / 3] * 30 + [2.0] * 10))
+    half = train.SpeedWeights(SimpleNamespace(obs=obs.numpy()), DOM.fps, 0.5)(obs)
+    assert 2 / 3 < float(half[0]) < 1 < float(half[-1]) < 2
+    # faster than any training window: the last bin's weight, not an index error
+    fast = torch.zeros(1, 8, 2)
+    fast[0, :, 0] = torch.arange(8.0) * 100
+    assert float(balanced(fast)[0]) == pytest.approx(2.0)
+    # a bin of one window among thousands is capped
+    lone = torch.cat([obs[:1].expand(5000, 8, 2), obs[-1:]])
+    capped = train.SpeedWeights(SimpleNamespace(obs=lone.numpy()), DOM.fps, 1.0)(lone)
+    assert float(capped[-1]) == pytest.approx(train.SPEED_WEIGHT_CAP) and float(capped.mean()) == pytest.approx(1, 1e-3)
+    # uniform weights are the plain loss
+    p, t = torch.zeros(3, 4, 2), torch.rand(3, 4, 2)
+    for kind in train.LOSSES:
+        torch.testing.assert_close(train.loss_fn(p, t, kind, 0.1, torch.ones(3)), train.loss_fn(p, t, kind, 0.1))
+    w = synth_sets["train"]  # walkers of 0.5-1.5 m/s; every third scene four times as fast (bins 1 and 2)
+    fast = np.repeat(w.scene_starts[:-1] * 0 + (np.arange(w.n_scenes) % 3 == 0), np.diff(w.scene_starts))
+    scale = np.where(fast, 4.0, 1.0).astype(np.float32)[:, None, None]
+    w = replace(w, obs=w.obs * scale, fut=w.fut * scale)
+    assert len(torch.unique(train.SpeedWeights(w, DOM.fps, 1.0)(torch.from_numpy(w.obs)))) > 1
+    run = train.fit(replace(OPTS, speed_balance=1.0), w, synth_sets["val"], DOM, tmp_path / "s", progress=False)
+    plain = train.fit(OPTS, w, synth_sets["val"], DOM, tmp_path / "p", progress=False)
+    assert run.history[0]["val_ade"] != plain.history[0]["val_ade"]
+    for bad in (-1.0, math.inf):
+        with pytest.raises(ValueError, match="speed_balance"):
+            train.TrainOptions(speed_balance=bad)
+
+
 def test_blend_is_an_export_setting_recorded_in_the_command():
     parser = argparse.ArgumentParser()
     train.add_cli(parser.add_subparsers(dest="command"))
