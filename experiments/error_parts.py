@@ -3,8 +3,9 @@
 Each window's frame is its 4-step velocity (the model's own heading frame): "along" is the error along it, "across"
 the error to its left. Per model file (an ONNX file or a bundled name) on one held-out source's windows (clean
 inputs, one `Predictor.predict` call per scene), at the last future step: mean |along| and |across| error, the mean
-signed across drift of the prediction, and by speed bin (the 4-step speed) |across| error and |along| error, beside
-the same figures of each baseline. `all` scores the US-101 test scenarios (what a model trained on all sources is
+signed across drift of the prediction, the mean signed along error ("lag": below 0 the prediction falls behind the
+car, as a baseline does when traffic speeds up), and by speed bin (the 4-step speed) |across| error, |along| error
+and lag, beside the same figures of each baseline. `all` scores the US-101 test scenarios (what a model trained on all sources is
 tested on).
 
     python experiments/error_parts.py us101 runs/robust/vAZ-us101_s0/vehicle-us101.onnx [--baselines cv1,ca4]
@@ -36,7 +37,7 @@ def parts(pred: np.ndarray, obs: np.ndarray, fut: np.ndarray, fps: float) -> dic
     left = np.stack([-u[:, 1], u[:, 0]], 1)
     error, moved = pred[:, -1] - fut[:, -1], pred[:, -1] - obs[:, -1]
     return {"ade": np.linalg.norm(pred - fut, axis=-1).mean(1), "along": np.abs((error * u).sum(1)),
-            "across": np.abs((error * left).sum(1)), "drift": (moved * left).sum(1),
+            "across": np.abs((error * left).sum(1)), "drift": (moved * left).sum(1), "lag": (error * u).sum(1),
             "speed": np.linalg.norm(v4, axis=1) * fps}
 
 
@@ -81,18 +82,20 @@ def main(argv=None) -> int:
     for name in args.baselines.split(","):
         rows[name] = baseline_predict(name, obs, dom.t_out)
     print(f"{args.held_out}: {len(obs)} windows, errors at the last step ({dom.t_out / dom.fps:g} s), metres")
-    print(f"{'':40s} {'ADE':>6s} {'|along|':>8s} {'|across|':>8s} {'drift':>7s}  |across| / |along| by speed (m/s)")
-    print(f"{'':40s} {'':31s}  " + "  ".join(f"{lo}-{hi}" for lo, hi in SPEED_BINS))
+    print(f"{'':40s} {'ADE':>6s} {'|along|':>8s} {'|across|':>8s} {'drift':>7s} {'lag':>7s}  "
+          "|across| / |along| / lag by speed (m/s)")
+    print(f"{'':40s} {'':39s}  " + "  ".join(f"{lo}-{hi}" for lo, hi in SPEED_BINS))
     for name, pred in rows.items():
         f = parts(np.asarray(pred, np.float64), obs, fut, dom.fps)
         by_speed = []
         for lo, hi in SPEED_BINS:
             m = (f["speed"] >= lo) & (f["speed"] < hi)
-            by_speed.append(f"{f['across'][m].mean():.3f}/{f['along'][m].mean():.3f} (n {m.sum()})" if m.any() else "-")
+            by_speed.append(f"{f['across'][m].mean():.3f}/{f['along'][m].mean():.3f}/{f['lag'][m].mean():+.2f} "
+                            f"(n {m.sum()})" if m.any() else "-")
         path, _, part = name.partition(" (")
         label = Path(path).parent.name + (f" ({part}" if part else "") if Path(path).is_file() else name
         print(f"{label[:40]:40s} {f['ade'].mean():6.3f} {f['along'].mean():8.3f} {f['across'].mean():8.3f} "
-              f"{f['drift'].mean():+7.3f}  " + "  ".join(by_speed))
+              f"{f['drift'].mean():+7.3f} {f['lag'].mean():+7.3f}  " + "  ".join(by_speed))
     return 0
 
 
