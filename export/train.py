@@ -229,13 +229,18 @@ def _pedestrian(root: Path, split: Optional[str]) -> Tuple[Domain, Dict[str, Win
 # scenes, evenly over its files, so it weighs about as much as US-101; a held-out openacc is scored whole.
 OPENACC_TRAIN_SCENES = 700
 OPENACC_VAL_SCENES = 100
+# openacc's two tracks (file names say which): the circular dynamic platform (constant curvature, seen in the past
+# window) and the handling course (straights into curves that the past window cannot show).
+OPENACC_FILES = ("all", "dynamic", "handling")
 
 
-def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENACC_TRAIN_SCENES) -> Dict[str, Windows]:
+def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENACC_TRAIN_SCENES,
+                openacc_files: str = "all") -> Dict[str, Windows]:
     """A vehicle source's "train" and "val" parts (for the folds that train on it) and "all" (held out).
 
     US-101: its train / val scenarios (held out: both; its test scenarios are never used here). The arterials:
-    every file but the last / the last. openacc: every 10th file validates; both parts thinned (above)."""
+    every file but the last / the last. openacc: every 10th file (of those `openacc_files` keeps: all, or one
+    track's) validates; both parts thinned (above); held out, it is scored whole whatever `openacc_files`."""
     if road == "us101":
         part = {p: us101_windows(root / US101_CSV, split=p, t_in=dom.t_in, t_out=dom.t_out) for p in ("train", "val")}
         return {**part, "all": concat_windows([part["train"], part["val"]])}
@@ -244,31 +249,36 @@ def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENAC
         raise ValueError(f"no vehicle CSVs under {root / 'extra' / 'vehicle' / road}")
     windows = [vehicle_windows(f, dom.t_in, dom.t_out) for f in files]
     if road == "openacc":
-        val = [i % 10 == 9 for i in range(len(files))]
-        parts = {"train": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if not v]),
-                                           openacc_scenes),
-                 "val": subsample_scenes(concat_windows([w for w, v in zip(windows, val) if v]), OPENACC_VAL_SCENES)}
+        kept = [w for f, w in zip(files, windows) if openacc_files == "all" or f"_{openacc_files}_" in f.name]
+        val = [i % 10 == 9 for i in range(len(kept))]
+        parts = {"train": subsample_scenes(concat_windows([w for w, v in zip(kept, val) if not v]), openacc_scenes),
+                 "val": subsample_scenes(concat_windows([w for w, v in zip(kept, val) if v]), OPENACC_VAL_SCENES)}
     else:
         parts = {"train": concat_windows(windows[:-1]), "val": windows[-1]}
     return {**parts, "all": concat_windows(windows)}
 
 
-def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = None
+def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = None, openacc_files: str = "all"
              ) -> Tuple[Domain, Dict[str, Windows], str]:
     """Leave-one-road-out over VEHICLE_ROADS; with none held out the US-101 test scenarios are the test set.
-    `openacc_scenes`: openacc's training part thinned to this many scenes (default OPENACC_TRAIN_SCENES)."""
+    `openacc_scenes`: openacc's training part thinned to this many scenes (default OPENACC_TRAIN_SCENES);
+    `openacc_files`: which of its tracks it trains on (OPENACC_FILES)."""
     openacc_scenes = openacc_scenes or OPENACC_TRAIN_SCENES
+    if openacc_files not in OPENACC_FILES:
+        raise ValueError(f"openacc_files must be one of {OPENACC_FILES}, got {openacc_files!r}")
     if split not in (None, "all") + VEHICLE_ROADS:
         raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
     dom = get_domain("vehicle")
     held = None if split in (None, "all") else split
     kept = [r for r in VEHICLE_ROADS if r != held]
-    parts = {r: _road_parts(root, r, dom, openacc_scenes) for r in kept}
+    parts = {r: _road_parts(root, r, dom, openacc_scenes, openacc_files) for r in kept}
     sets = {p: concat_windows([parts[r][p] for r in kept]) for p in ("train", "val")}
     sets["test"] = (_road_parts(root, held, dom)["all"] if held else
                     us101_windows(root / US101_CSV, split="test", t_in=dom.t_in, t_out=dom.t_out))
     return dom, sets, (f"general vehicle model: train and select on {', '.join(kept)} (US-101: train / val scenarios; "
-                       "arterials: all files but the last / the last; openacc: 9 in 10 files / the rest, thinned to "
+                       "arterials: all files but the last / the last; openacc"
+                       + ("" if openacc_files == "all" else f" ({openacc_files} track files only)")
+                       + ": 9 in 10 files / the rest, thinned to "
                        f"{openacc_scenes} / {OPENACC_VAL_SCENES} scenes), test on "
                        + (f"the held-out road {held} (whole; US-101: its train + val scenarios)" if held
                           else "the US-101 test scenarios"))
@@ -278,14 +288,14 @@ DATASETS = {"eth_ucy": _eth_ucy, "us101": _us101, "pedestrian": _pedestrian, "ve
 
 
 def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
-              max_scenes: Optional[int] = None, openacc_scenes: Optional[int] = None
-              ) -> Tuple[Domain, Dict[str, Windows], str]:
+              max_scenes: Optional[int] = None, openacc_scenes: Optional[int] = None,
+              openacc_files: Optional[str] = None) -> Tuple[Domain, Dict[str, Windows], str]:
     """(Domain, {"train", "val", "test": Windows}, description of the data) of a domain in :data:`DATASETS`."""
     if domain not in DATASETS:
         raise ValueError(f"domain must be one of {tuple(DATASETS)}, got {domain!r}")
-    if openacc_scenes is not None and domain != "vehicle":
-        raise ValueError(f"openacc_scenes is an option of the vehicle domain only, not of {domain!r}")
-    extra = {} if openacc_scenes is None else {"openacc_scenes": openacc_scenes}
+    extra = {k: v for k, v in (("openacc_scenes", openacc_scenes), ("openacc_files", openacc_files)) if v is not None}
+    if extra and domain != "vehicle":
+        raise ValueError(f"{', '.join(extra)} is an option of the vehicle domain only, not of {domain!r}")
     dom, sets, desc = DATASETS[domain](Path(data_root), split, **extra)
     return dom, {k: subsample_scenes(v, max_scenes) for k, v in sets.items()}, desc
 
@@ -610,6 +620,9 @@ def add_cli(sub) -> argparse.ArgumentParser:
     p.add_argument("--max-scenes", type=int, help="use at most N scenes of each part (tiny runs)")
     p.add_argument("--openacc-scenes", type=int, help=f"vehicle domain: openacc's training part thinned to N scenes "
                                                        f"(default {OPENACC_TRAIN_SCENES})")
+    p.add_argument("--openacc-files", choices=OPENACC_FILES, help="vehicle domain: the openacc tracks it trains on "
+                   "(dynamic: the circular platform; handling: the course of straights and curves; default all); "
+                   "a held-out openacc is scored whole")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
     p.add_argument("--name", help="model name (default the split, or us101)")
@@ -686,6 +699,8 @@ def command_of(args: argparse.Namespace) -> str:
         parts += ["--max-scenes", str(args.max_scenes)]
     if args.openacc_scenes:
         parts += ["--openacc-scenes", str(args.openacc_scenes)]
+    if args.openacc_files not in (None, "all"):
+        parts += ["--openacc-files", args.openacc_files]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -707,7 +722,11 @@ def run(args: argparse.Namespace) -> int:
         print("python -m export train: error: --openacc-scenes takes a positive count, with --domain vehicle only",
               file=sys.stderr)
         return 2
-    dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes, args.openacc_scenes)
+    if args.openacc_files is not None and args.domain != "vehicle":
+        print("python -m export train: error: --openacc-files is an option of --domain vehicle only", file=sys.stderr)
+        return 2
+    dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes, args.openacc_scenes,
+                                args.openacc_files)
     try:  # what depends on the domain's t_in (a blend baseline's window), checked before training, not after
         Pishgu(exported_config(o.model_config(dom.t_in, dom.t_out), args.shrink, args.blend))
     except ValueError as e:

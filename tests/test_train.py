@@ -226,6 +226,37 @@ def test_openacc_scenes_thins_its_training_part_and_is_recorded(capsys):
     assert wrong.func(wrong) == 2 and "--openacc-scenes" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(not (SHARED.parent / "extra" / "vehicle" / "openacc").is_dir(),
+                    reason="../shared openacc data absent")
+def test_openacc_files_picks_one_track_for_training_and_keeps_a_held_out_openacc_whole(capsys):
+    root = SHARED.parent / "extra" / "vehicle" / "openacc"
+    sources = {g: {f.name for f in root.glob(f"*_{g}_*.csv")} for g in ("dynamic", "handling")}
+    assert sources["dynamic"] and sources["handling"]
+    sets = {g: train.load_data("vehicle", "us101", SHARED.parent, openacc_files=g) for g in ("all", "dynamic",
+                                                                                            "handling")}
+    for g in ("dynamic", "handling"):
+        _, parts, desc = sets[g]
+        assert f"({g} track files only)" in desc
+        used = {Path(src).name for src in parts["train"].scene_source + parts["val"].scene_source
+                if "openacc" in str(src)}
+        assert used and used <= sources[g]  # only that track's files, in training and in validation
+        assert parts["test"].n_samples == sets["all"][1]["test"].n_samples  # the held-out road is untouched
+    held = {g: train.load_data("vehicle", "openacc", SHARED.parent, openacc_files=g)[1]["test"].n_samples
+            for g in ("all", "dynamic")}
+    assert held["all"] == held["dynamic"]  # a held-out openacc is scored whole
+    with pytest.raises(ValueError, match="openacc_files"):
+        train.load_data("vehicle", "us101", SHARED.parent, openacc_files="circle")
+    with pytest.raises(ValueError, match="vehicle domain only"):
+        train.load_data("pedestrian", "dut", SHARED.parent, openacc_files="dynamic")
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-files", "dynamic"])
+    assert train.command_of(args).endswith("--openacc-files dynamic")
+    assert "--openacc-files" not in train.command_of(parser.parse_args(["train", "--domain", "vehicle"]))
+    wrong = parser.parse_args(["train", "--domain", "pedestrian", "--openacc-files", "dynamic"])
+    assert wrong.func(wrong) == 2 and "--openacc-files" in capsys.readouterr().err
+
+
 def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     o = train.TrainOptions(model=PishguConfig.edge(interaction=16, interaction_range=5.0))
     cfg = o.model_config(15, 25)
