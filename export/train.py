@@ -232,15 +232,55 @@ OPENACC_VAL_SCENES = 100
 # openacc's two tracks (file names say which): the circular dynamic platform (constant curvature, seen in the past
 # window) and the handling course (straights into curves that the past window cannot show).
 OPENACC_FILES = ("all", "dynamic", "handling")
+CIRCLE_FIT_MAX = 1.5  # m: rms distance of a scene's points from its fitted circle, beyond which it is not unrolled
+
+
+def unroll_circles(w: Windows, share: float, max_residual: float = CIRCLE_FIT_MAX) -> Tuple[Windows, int]:
+    """`w` with a `share` of its scenes (evenly spread) laid straight: each chosen scene's points, past and future,
+    get a least-squares circle (centre c, radius R) and go to (R (angle - the scene's mean angle), R - distance
+    from c), so that driving round the circle becomes driving along a straight road, at the same speeds and gaps,
+    with the same wobble across it (an orientation-preserving map; distances along are exact at radius R). Scenes
+    whose points lie farther than `max_residual` (rms) from their circle stay as they are. Returns the windows
+    and how many scenes were unrolled."""
+    if share <= 0:
+        return w, 0
+    obs, fut = w.obs.astype(np.float64), w.fut.astype(np.float64)
+    picked = np.floor((np.arange(w.n_scenes) + 1) * share) > np.floor(np.arange(w.n_scenes) * share)
+    done = 0
+    for i in np.flatnonzero(picked):
+        rows = w.scene_slice(int(i))
+        points = np.concatenate([obs[rows], fut[rows]], 1)  # (n, T, 2)
+        flat = points.reshape(-1, 2)
+        mean = flat.mean(0)
+        q = flat - mean  # fitted in centred coordinates: the solve stays well conditioned far from the origin
+        a = np.c_[q, np.ones(len(q))]
+        (d, e, f), *_ = np.linalg.lstsq(a, -(q ** 2).sum(1), rcond=None)
+        centre = -0.5 * np.array([d, e])
+        radius_sq = centre @ centre - f
+        if not radius_sq > 0:
+            continue
+        radius = np.sqrt(radius_sq)
+        offset = points - (centre + mean)
+        distance = np.linalg.norm(offset, axis=-1)
+        if np.sqrt(np.mean((distance - radius) ** 2)) > max_residual:
+            continue
+        angle = np.arctan2(offset[..., 1], offset[..., 0])
+        reference = np.arctan2(*(q.mean(0) - centre)[::-1])
+        angle = (angle - reference + np.pi) % (2 * np.pi) - np.pi  # within half a turn of the scene's middle
+        straight = np.stack([radius * angle, radius - distance], -1)
+        obs[rows], fut[rows] = straight[:, :w.obs.shape[1]], straight[:, w.obs.shape[1]:]
+        done += 1
+    return replace(w, obs=obs.astype(w.obs.dtype), fut=fut.astype(w.fut.dtype)), done
 
 
 def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENACC_TRAIN_SCENES,
-                openacc_files: str = "all") -> Dict[str, Windows]:
+                openacc_files: str = "all", openacc_unroll: float = 0.0) -> Dict[str, Windows]:
     """A vehicle source's "train" and "val" parts (for the folds that train on it) and "all" (held out).
 
     US-101: its train / val scenarios (held out: both; its test scenarios are never used here). The arterials:
     every file but the last / the last. openacc: every 10th file (of those `openacc_files` keeps: all, or one
-    track's) validates; both parts thinned (above); held out, it is scored whole whatever `openacc_files`."""
+    track's) validates; both parts thinned (above), a share `openacc_unroll` of the circular platform's scenes laid
+    straight (`unroll_circles`); held out, it is scored whole and as recorded, whatever these options."""
     if road == "us101":
         part = {p: us101_windows(root / US101_CSV, split=p, t_in=dom.t_in, t_out=dom.t_out) for p in ("train", "val")}
         return {**part, "all": concat_windows([part["train"], part["val"]])}
@@ -249,7 +289,8 @@ def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENAC
         raise ValueError(f"no vehicle CSVs under {root / 'extra' / 'vehicle' / road}")
     windows = [vehicle_windows(f, dom.t_in, dom.t_out) for f in files]
     if road == "openacc":
-        kept = [w for f, w in zip(files, windows) if openacc_files == "all" or f"_{openacc_files}_" in f.name]
+        kept = [unroll_circles(w, openacc_unroll)[0] if "_dynamic_" in f.name else w
+                for f, w in zip(files, windows) if openacc_files == "all" or f"_{openacc_files}_" in f.name]
         val = [i % 10 == 9 for i in range(len(kept))]
         parts = {"train": subsample_scenes(concat_windows([w for w, v in zip(kept, val) if not v]), openacc_scenes),
                  "val": subsample_scenes(concat_windows([w for w, v in zip(kept, val) if v]), OPENACC_VAL_SCENES)}
@@ -258,26 +299,31 @@ def _road_parts(root: Path, road: str, dom: Domain, openacc_scenes: int = OPENAC
     return {**parts, "all": concat_windows(windows)}
 
 
-def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = None, openacc_files: str = "all"
-             ) -> Tuple[Domain, Dict[str, Windows], str]:
+def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = None, openacc_files: str = "all",
+             openacc_unroll: float = 0.0) -> Tuple[Domain, Dict[str, Windows], str]:
     """Leave-one-road-out over VEHICLE_ROADS; with none held out the US-101 test scenarios are the test set.
     `openacc_scenes`: openacc's training part thinned to this many scenes (default OPENACC_TRAIN_SCENES);
-    `openacc_files`: which of its tracks it trains on (OPENACC_FILES)."""
+    `openacc_files`: which of its tracks it trains on (OPENACC_FILES); `openacc_unroll`: the share of its circular
+    platform's training scenes laid straight."""
     openacc_scenes = openacc_scenes or OPENACC_TRAIN_SCENES
     if openacc_files not in OPENACC_FILES:
         raise ValueError(f"openacc_files must be one of {OPENACC_FILES}, got {openacc_files!r}")
+    if not 0 <= openacc_unroll <= 1:
+        raise ValueError(f"openacc_unroll is a share in [0, 1], got {openacc_unroll}")
     if split not in (None, "all") + VEHICLE_ROADS:
         raise ValueError(f"--split must be all or a held-out road of {VEHICLE_ROADS}, got {split!r}")
     dom = get_domain("vehicle")
     held = None if split in (None, "all") else split
     kept = [r for r in VEHICLE_ROADS if r != held]
-    parts = {r: _road_parts(root, r, dom, openacc_scenes, openacc_files) for r in kept}
+    parts = {r: _road_parts(root, r, dom, openacc_scenes, openacc_files, openacc_unroll) for r in kept}
     sets = {p: concat_windows([parts[r][p] for r in kept]) for p in ("train", "val")}
     sets["test"] = (_road_parts(root, held, dom)["all"] if held else
                     us101_windows(root / US101_CSV, split="test", t_in=dom.t_in, t_out=dom.t_out))
     return dom, sets, (f"general vehicle model: train and select on {', '.join(kept)} (US-101: train / val scenarios; "
                        "arterials: all files but the last / the last; openacc"
                        + ("" if openacc_files == "all" else f" ({openacc_files} track files only)")
+                       + (f" (a share {openacc_unroll:g} of the circular platform's scenes laid straight)" if openacc_unroll
+                          else "")
                        + ": 9 in 10 files / the rest, thinned to "
                        f"{openacc_scenes} / {OPENACC_VAL_SCENES} scenes), test on "
                        + (f"the held-out road {held} (whole; US-101: its train + val scenarios)" if held
@@ -289,11 +335,13 @@ DATASETS = {"eth_ucy": _eth_ucy, "us101": _us101, "pedestrian": _pedestrian, "ve
 
 def load_data(domain: str, split: Optional[str], data_root: Path = DEFAULT_DATA,
               max_scenes: Optional[int] = None, openacc_scenes: Optional[int] = None,
-              openacc_files: Optional[str] = None) -> Tuple[Domain, Dict[str, Windows], str]:
+              openacc_files: Optional[str] = None, openacc_unroll: Optional[float] = None
+              ) -> Tuple[Domain, Dict[str, Windows], str]:
     """(Domain, {"train", "val", "test": Windows}, description of the data) of a domain in :data:`DATASETS`."""
     if domain not in DATASETS:
         raise ValueError(f"domain must be one of {tuple(DATASETS)}, got {domain!r}")
-    extra = {k: v for k, v in (("openacc_scenes", openacc_scenes), ("openacc_files", openacc_files)) if v is not None}
+    extra = {k: v for k, v in (("openacc_scenes", openacc_scenes), ("openacc_files", openacc_files),
+                               ("openacc_unroll", openacc_unroll)) if v is not None}
     if extra and domain != "vehicle":
         raise ValueError(f"{', '.join(extra)} is an option of the vehicle domain only, not of {domain!r}")
     dom, sets, desc = DATASETS[domain](Path(data_root), split, **extra)
@@ -623,6 +671,9 @@ def add_cli(sub) -> argparse.ArgumentParser:
     p.add_argument("--openacc-files", choices=OPENACC_FILES, help="vehicle domain: the openacc tracks it trains on "
                    "(dynamic: the circular platform; handling: the course of straights and curves; default all); "
                    "a held-out openacc is scored whole")
+    p.add_argument("--openacc-unroll", type=float, metavar="SHARE", help="vehicle domain: this share of openacc's "
+                   "circular-platform training scenes laid straight (fast steady driving on a straight road, from "
+                   "real cars; default 0); a held-out openacc is scored as recorded")
     p.add_argument("--run-dir", help="checkpoints and history (default runs/<name>_s<seed>)")
     p.add_argument("--out", help="ONNX file to write (default <run-dir>/<name>.onnx)")
     p.add_argument("--name", help="model name (default the split, or us101)")
@@ -701,6 +752,8 @@ def command_of(args: argparse.Namespace) -> str:
         parts += ["--openacc-scenes", str(args.openacc_scenes)]
     if args.openacc_files not in (None, "all"):
         parts += ["--openacc-files", args.openacc_files]
+    if args.openacc_unroll:
+        parts += ["--openacc-unroll", str(args.openacc_unroll)]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -722,11 +775,17 @@ def run(args: argparse.Namespace) -> int:
         print("python -m export train: error: --openacc-scenes takes a positive count, with --domain vehicle only",
               file=sys.stderr)
         return 2
-    if args.openacc_files is not None and args.domain != "vehicle":
-        print("python -m export train: error: --openacc-files is an option of --domain vehicle only", file=sys.stderr)
+    for flag in ("openacc_files", "openacc_unroll"):
+        if getattr(args, flag) is not None and args.domain != "vehicle":
+            print(f"python -m export train: error: --{flag.replace('_', '-')} is an option of --domain vehicle only",
+                  file=sys.stderr)
+            return 2
+    try:
+        dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes,
+                                    args.openacc_scenes, args.openacc_files, args.openacc_unroll)
+    except ValueError as e:
+        print(f"python -m export train: error: {e}", file=sys.stderr)
         return 2
-    dom, sets, desc = load_data(args.domain, args.split, Path(args.data_root), args.max_scenes, args.openacc_scenes,
-                                args.openacc_files)
     try:  # what depends on the domain's t_in (a blend baseline's window), checked before training, not after
         Pishgu(exported_config(o.model_config(dom.t_in, dom.t_out), args.shrink, args.blend))
     except ValueError as e:

@@ -257,6 +257,58 @@ def test_openacc_files_picks_one_track_for_training_and_keeps_a_held_out_openacc
     assert wrong.func(wrong) == 2 and "--openacc-files" in capsys.readouterr().err
 
 
+
+def test_unroll_circles_lays_a_circular_drive_straight_and_keeps_speeds_and_gaps():
+    # two cars 10 m apart on a circle of radius 140 m round (500, -300), 15 m/s, 10 Hz, 40 steps; the second scene
+    # is a straight road that no circle fits
+    t = np.arange(40) / 10.0
+    rows = []
+    for lag in (0.0, 10.0):
+        arc = (15 * t - lag) / 140
+        rows.append(np.stack([500 + 140 * np.cos(arc), -300 + 140 * np.sin(arc)], -1))
+    wobble = np.stack([15 * t, 0.8 * np.sin(3 * t)], -1)
+    points = np.stack(rows + [wobble, wobble + [0, 3.7]]).astype(np.float32)
+    w = Windows(obs=points[:, :15], fut=points[:, 15:], scene=np.array([0, 0, 1, 1]),
+                scene_starts=np.array([0, 2, 4]), track=np.arange(4), scene_source=("circle", "road"),
+                scene_frame=np.array([0, 0]))
+    straight, done = train.unroll_circles(w, 1.0, max_residual=0.5)
+    assert done == 1  # the circle only: the straight road's points lie metres off any circle
+    laid = np.concatenate([straight.obs[:2], straight.fut[:2]], 1).astype(np.float64)
+    np.testing.assert_allclose(laid[..., 1], 0, atol=1e-3)  # on the straight line, no turn left
+    np.testing.assert_allclose(np.diff(laid[..., 0], axis=1), 1.5, atol=1e-3)  # 15 m/s along it, in order
+    np.testing.assert_allclose(laid[0, :, 0] - laid[1, :, 0], 10, atol=1e-3)  # the gap kept
+    np.testing.assert_array_equal(straight.obs[2:], w.obs[2:])
+    assert train.unroll_circles(w, 0.0) == (w, 0)
+    half, done = train.unroll_circles(replace(w, obs=w.obs[[0, 1, 0, 1]], fut=w.fut[[0, 1, 0, 1]]), 0.5)
+    assert done == 1 and np.array_equal(half.obs[:2], w.obs[:2]) and not np.array_equal(half.obs[2:], w.obs[:2])
+    clockwise, _ = train.unroll_circles(replace(w, obs=w.obs[:, :, ::-1].copy(), fut=w.fut[:, :, ::-1].copy()), 1.0)
+    lead = np.concatenate([clockwise.obs[0], clockwise.fut[0]]).astype(np.float64)  # mirrored: driven the other way
+    np.testing.assert_allclose(np.abs(np.diff(lead[:, 0])), 1.5, atol=1e-3)
+
+
+@pytest.mark.skipif(not (SHARED.parent / "extra" / "vehicle" / "openacc").is_dir(),
+                    reason="../shared openacc data absent")
+def test_openacc_unroll_straightens_its_circular_platform_in_training_only(capsys):
+    _, plain, _ = train.load_data("vehicle", "us101", SHARED.parent)
+    _, unrolled, desc = train.load_data("vehicle", "us101", SHARED.parent, openacc_unroll=1.0)
+    assert "(a share 1 of the circular platform's scenes laid straight)" in desc
+    assert unrolled["train"].n_samples == plain["train"].n_samples
+    circle = np.array(["_dynamic_" in src for src in plain["train"].scene_source])[plain["train"].scene]
+    assert circle.any() and (~circle).any()
+    assert not np.allclose(unrolled["train"].obs[circle], plain["train"].obs[circle])
+    np.testing.assert_array_equal(unrolled["train"].obs[~circle], plain["train"].obs[~circle])
+    held = [train.load_data("vehicle", "openacc", SHARED.parent, openacc_unroll=u)[1]["test"] for u in (0.0, 1.0)]
+    np.testing.assert_array_equal(held[0].obs, held[1].obs)  # a held-out openacc is scored as recorded
+    with pytest.raises(ValueError, match="openacc_unroll"):
+        train.load_data("vehicle", "us101", SHARED.parent, openacc_unroll=1.5)
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-unroll", "0.5"])
+    assert train.command_of(args).endswith("--openacc-unroll 0.5")
+    wrong = parser.parse_args(["train", "--domain", "vehicle", "--openacc-unroll", "2"])
+    assert wrong.func(wrong) == 2 and "openacc_unroll" in capsys.readouterr().err
+
+
 def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
     o = train.TrainOptions(model=PishguConfig.edge(interaction=16, interaction_range=5.0))
     cfg = o.model_config(15, 25)
