@@ -5,8 +5,8 @@ the error to its left. Per model file (an ONNX file or a bundled name) on one he
 inputs, one `Predictor.predict` call per scene), at the last future step: mean |along| and |across| error, the mean
 signed across drift of the prediction, the mean signed along error ("lag": below 0 the prediction falls behind the
 car, as a baseline does when traffic speeds up), and by speed bin (the 4-step speed) |across| error, |along| error
-and lag, beside the same figures of each baseline. `all` scores the US-101 test scenarios (what a model trained on all sources is
-tested on).
+and lag, beside the same figures of each baseline. `all` scores the US-101 test scenarios (what a model trained on
+all sources is tested on).
 
     python experiments/error_parts.py us101 runs/robust/vAZ-us101_s0/vehicle-us101.onnx [--baselines cv1,ca4]
 

@@ -322,8 +322,8 @@ def _vehicle(root: Path, split: Optional[str], openacc_scenes: Optional[int] = N
     return dom, sets, (f"general vehicle model: train and select on {', '.join(kept)} (US-101: train / val scenarios; "
                        "arterials: all files but the last / the last; openacc"
                        + ("" if openacc_files == "all" else f" ({openacc_files} track files only)")
-                       + (f" (a share {openacc_unroll:g} of the circular platform's scenes laid straight)" if openacc_unroll
-                          else "")
+                       + (f" (a share {openacc_unroll:g} of the circular platform's scenes laid straight)"
+                          if openacc_unroll else "")
                        + ": 9 in 10 files / the rest, thinned to "
                        f"{openacc_scenes} / {OPENACC_VAL_SCENES} scenes), test on "
                        + (f"the held-out road {held} (whole; US-101: its train + val scenarios)" if held
