@@ -360,7 +360,7 @@ class SpeedWeights:
     """Per-window loss weights (share of the window's speed bin)^-power over a training set, mean 1 there, capped."""
 
     def __init__(self, train_w: Windows, fps: float, power: float):
-        self.fps, self.power = fps, power
+        self.fps = fps
         bins = self._bins(recorded_speed(torch.from_numpy(np.asarray(train_w.obs, np.float32)), fps))
         counts = torch.bincount(bins).double()
         raw = (counts / counts.sum()).clamp_min(1e-12) ** -power
@@ -382,27 +382,22 @@ class SpeedWeights:
 def loss_fn(pred: torch.Tensor, true: torch.Tensor, kind: str, beta: float = 0.1,
             weight: Optional[torch.Tensor] = None) -> torch.Tensor:
     """The training loss; `weight` (n,) weighs each subject's share (mean 1 over the training set)."""
-    if weight is not None:
-        per_subject = {"l2": lambda d: d.mean(1), "l2sum": lambda d: d.sum(1),
-                       "l2final": lambda d: d.mean(1) + d[:, -1]}
-        if kind in per_subject:
-            d = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)
-            return (per_subject[kind](d) * weight).mean()
-        if kind == "mse":
-            return (((pred - true) ** 2).sum(-1).mean(1) * weight).mean()
-        if kind == "smoothl1":
-            return (F.smooth_l1_loss(pred, true, beta=beta, reduction="none").sum(-1).mean(1) * weight).mean()
-        raise ValueError(kind)
     if kind in ("l2", "l2sum", "l2final"):
-        d = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)  # (n, T)
+        per_step = torch.sqrt(((pred - true) ** 2).sum(-1) + 1e-9)  # (n, T)
+    elif kind == "mse":
+        per_step = ((pred - true) ** 2).sum(-1)
+    elif kind == "smoothl1":
+        per_step = F.smooth_l1_loss(pred, true, beta=beta, reduction="none").sum(-1)
+    else:
+        raise ValueError(kind)
+    if weight is None:
         if kind == "l2final":  # the horizon's end weighs as much as the whole path
-            return d.mean() + d[:, -1].mean()
-        return d.mean() if kind == "l2" else d.sum(1).mean()
-    if kind == "mse":
-        return ((pred - true) ** 2).sum(-1).mean()
-    if kind == "smoothl1":
-        return F.smooth_l1_loss(pred, true, beta=beta, reduction="none").sum(-1).mean()
-    raise ValueError(kind)
+            return per_step.mean() + per_step[:, -1].mean()
+        return per_step.sum(1).mean() if kind == "l2sum" else per_step.mean()
+    per_subject = per_step.sum(1) if kind == "l2sum" else per_step.mean(1)
+    if kind == "l2final":
+        per_subject = per_subject + per_step[:, -1]
+    return (per_subject * weight).mean()
 
 
 @torch.no_grad()

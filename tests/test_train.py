@@ -208,6 +208,21 @@ def test_cli_on_a_few_hotel_scenes(tmp_path, capsys):
     np.testing.assert_allclose(blended.predict(frame), want, atol=1e-4)
 
 
+def _train_cli() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser()
+    train.add_cli(parser.add_subparsers(dest="command"))
+    return parser
+
+
+def _recorded_and_refused(capsys, flag, wrong, named):
+    """`flag` (a vehicle data option) ends the recorded command; `train` with `wrong` exits 2 naming `named`."""
+    parser = _train_cli()
+    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", *flag])
+    assert train.command_of(args).endswith(" ".join(flag))
+    bad = parser.parse_args(["train", *wrong])
+    assert bad.func(bad) == 2 and named in capsys.readouterr().err
+
+
 @pytest.mark.skipif(not (SHARED.parent / "extra" / "vehicle" / "openacc").is_dir(),
                     reason="../shared openacc data absent")
 def test_openacc_scenes_thins_its_training_part_and_is_recorded(capsys):
@@ -218,12 +233,8 @@ def test_openacc_scenes_thins_its_training_part_and_is_recorded(capsys):
     assert (more["val"].n_samples, more["test"].n_samples) == (default["val"].n_samples, default["test"].n_samples)
     with pytest.raises(ValueError, match="vehicle domain only"):
         train.load_data("pedestrian", "dut", SHARED.parent, openacc_scenes=100)
-    parser = argparse.ArgumentParser()
-    train.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-scenes", "1400"])
-    assert train.command_of(args).endswith("--openacc-scenes 1400")
-    wrong = parser.parse_args(["train", "--domain", "pedestrian", "--openacc-scenes", "10"])
-    assert wrong.func(wrong) == 2 and "--openacc-scenes" in capsys.readouterr().err
+    _recorded_and_refused(capsys, ["--openacc-scenes", "1400"], ["--domain", "pedestrian", "--openacc-scenes", "10"],
+                          "--openacc-scenes")
 
 
 @pytest.mark.skipif(not (SHARED.parent / "extra" / "vehicle" / "openacc").is_dir(),
@@ -248,13 +259,9 @@ def test_openacc_files_picks_one_track_for_training_and_keeps_a_held_out_openacc
         train.load_data("vehicle", "us101", SHARED.parent, openacc_files="circle")
     with pytest.raises(ValueError, match="vehicle domain only"):
         train.load_data("pedestrian", "dut", SHARED.parent, openacc_files="dynamic")
-    parser = argparse.ArgumentParser()
-    train.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-files", "dynamic"])
-    assert train.command_of(args).endswith("--openacc-files dynamic")
-    assert "--openacc-files" not in train.command_of(parser.parse_args(["train", "--domain", "vehicle"]))
-    wrong = parser.parse_args(["train", "--domain", "pedestrian", "--openacc-files", "dynamic"])
-    assert wrong.func(wrong) == 2 and "--openacc-files" in capsys.readouterr().err
+    _recorded_and_refused(capsys, ["--openacc-files", "dynamic"],
+                          ["--domain", "pedestrian", "--openacc-files", "dynamic"], "--openacc-files")
+    assert "--openacc-files" not in train.command_of(_train_cli().parse_args(["train", "--domain", "vehicle"]))
 
 
 
@@ -301,12 +308,8 @@ def test_openacc_unroll_straightens_its_circular_platform_in_training_only(capsy
     np.testing.assert_array_equal(held[0].obs, held[1].obs)  # a held-out openacc is scored as recorded
     with pytest.raises(ValueError, match="openacc_unroll"):
         train.load_data("vehicle", "us101", SHARED.parent, openacc_unroll=1.5)
-    parser = argparse.ArgumentParser()
-    train.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["train", "--domain", "vehicle", "--split", "us101", "--openacc-unroll", "0.5"])
-    assert train.command_of(args).endswith("--openacc-unroll 0.5")
-    wrong = parser.parse_args(["train", "--domain", "vehicle", "--openacc-unroll", "2"])
-    assert wrong.func(wrong) == 2 and "openacc_unroll" in capsys.readouterr().err
+    _recorded_and_refused(capsys, ["--openacc-unroll", "0.5"], ["--domain", "vehicle", "--openacc-unroll", "2"],
+                          "openacc_unroll")
 
 
 def test_every_model_and_training_field_is_a_flag_and_reaches_the_options():
